@@ -1,0 +1,154 @@
+"""Pure-JAX neural-network primitives shared by every jvf model.
+
+Models are init/apply pairs over dict pytrees (stax / optax / brax style): ``init_*(key, ...) -> params`` returns a
+plain dict of arrays and ``*(params, x)`` applies it. No Flax, no Equinox. Every function is written for one example
+(or arbitrary leading batch dims where noted) and is vmapped by its callers.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+Params = dict
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Dense / norm / MLP
+# --------------------------------------------------------------------------------------------------------------------
+def init_dense(key: Array, d_in: int, d_out: int, *, bias: bool = True, scale: float = 1.0) -> Params:
+    """Truncated-normal fan-in init (std = scale / sqrt(d_in)). Returns {"w": [d_in, d_out], "b": [d_out]}."""
+    std = scale / math.sqrt(d_in)
+    w = std * jax.random.truncated_normal(key, -2.0, 2.0, (d_in, d_out), jnp.float32)
+    p = {"w": w}
+    if bias:
+        p["b"] = jnp.zeros((d_out,), jnp.float32)
+    return p
+
+
+def dense(p: Params, x: Array) -> Array:
+    """x [..., d_in] -> [..., d_out]. Computes in x's dtype (params are cast, so f32 params serve bf16 compute)."""
+    y = x @ p["w"].astype(x.dtype)
+    if "b" in p:
+        y = y + p["b"].astype(x.dtype)
+    return y
+
+
+def init_layer_norm(d: int) -> Params:
+    return {"scale": jnp.ones((d,), jnp.float32), "bias": jnp.zeros((d,), jnp.float32)}
+
+
+def layer_norm(p: Params | None, x: Array, eps: float = 1e-6) -> Array:
+    """LayerNorm over the last axis, in f32 for stability. ``p=None`` gives the affine-free norm (V-JEPA 2 output)."""
+    xf = x.astype(jnp.float32)
+    mu = xf.mean(-1, keepdims=True)
+    var = jnp.square(xf - mu).mean(-1, keepdims=True)
+    y = (xf - mu) * jax.lax.rsqrt(var + eps)
+    if p is not None:
+        y = y * p["scale"] + p["bias"]
+    return y.astype(x.dtype)
+
+
+def init_mlp(key: Array, sizes: list[int] | tuple[int, ...], *, final_scale: float = 1.0) -> Params:
+    """MLP with len(sizes)-1 dense layers: {"layers": [dense params, ...]}."""
+    keys = jax.random.split(key, len(sizes) - 1)
+    layers = []
+    for i, (k, a, b) in enumerate(zip(keys, sizes[:-1], sizes[1:])):
+        layers.append(init_dense(k, a, b, scale=final_scale if i == len(sizes) - 2 else 1.0))
+    return {"layers": layers}
+
+
+def mlp(p: Params, x: Array, act: Callable[[Array], Array] = jax.nn.gelu) -> Array:
+    """x [..., sizes[0]] -> [..., sizes[-1]]; activation between layers, none after the last."""
+    n = len(p["layers"])
+    for i, lp in enumerate(p["layers"]):
+        x = dense(lp, x)
+        if i < n - 1:
+            x = act(x)
+    return x
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Attention
+# --------------------------------------------------------------------------------------------------------------------
+def init_attention(key: Array, d: int, num_heads: int, *, d_kv: int | None = None) -> Params:
+    """Multi-head attention. d_kv is the width of the key/value source (cross-attention); defaults to d."""
+    if d % num_heads:
+        raise ValueError(f"width {d} is not divisible by num_heads {num_heads}")
+    d_kv = d if d_kv is None else d_kv
+    kq, kk, kv, ko = jax.random.split(key, 4)
+    return {
+        "q": init_dense(kq, d, d),
+        "k": init_dense(kk, d_kv, d),
+        "v": init_dense(kv, d_kv, d),
+        "o": init_dense(ko, d, d, scale=0.5),
+    }
+
+
+def attention(
+    p: Params,
+    x: Array,
+    *,
+    num_heads: int,
+    context: Array | None = None,
+    mask: Array | None = None,
+    rope: Callable[[Array, Array], tuple[Array, Array]] | None = None,
+) -> Array:
+    """Scaled dot-product attention for one sequence.
+
+    x [L, d] queries; context [S, d_kv] keys/values (defaults to x: self-attention);
+    mask [L, S] bool, True = may attend; rope(q, k) -> (q, k) with q [L, h, dh], k [S, h, dh] applies rotary
+    position embeddings. Returns [L, d].
+    """
+    ctx = x if context is None else context
+    L, d = x.shape
+    S = ctx.shape[0]
+    dh = d // num_heads
+    q = dense(p["q"], x).reshape(L, num_heads, dh)  # [L, h, dh]
+    k = dense(p["k"], ctx).reshape(S, num_heads, dh)  # [S, h, dh]
+    v = dense(p["v"], ctx).reshape(S, num_heads, dh)  # [S, h, dh]
+    if rope is not None:
+        q, k = rope(q, k)
+    logits = jnp.einsum("lhd,shd->hls", q, k).astype(jnp.float32) / math.sqrt(dh)  # [h, L, S]
+    if mask is not None:
+        logits = jnp.where(mask[None], logits, jnp.finfo(jnp.float32).min)
+    w = jax.nn.softmax(logits, axis=-1).astype(v.dtype)  # [h, L, S]
+    out = jnp.einsum("hls,shd->lhd", w, v).reshape(L, d)
+    return dense(p["o"], out)
+
+
+def init_block(key: Array, d: int, num_heads: int, mlp_ratio: float = 4.0) -> Params:
+    """Pre-norm transformer block: x + attn(ln(x)); x + mlp(ln(x))."""
+    ka, km = jax.random.split(key)
+    return {
+        "ln1": init_layer_norm(d),
+        "attn": init_attention(ka, d, num_heads),
+        "ln2": init_layer_norm(d),
+        "mlp": init_mlp(km, [d, int(d * mlp_ratio), d], final_scale=0.5),
+    }
+
+
+def block(p: Params, x: Array, *, num_heads: int, mask: Array | None = None, rope=None) -> Array:
+    """x [L, d] -> [L, d]."""
+    x = x + attention(p["attn"], layer_norm(p["ln1"], x), num_heads=num_heads, mask=mask, rope=rope)
+    x = x + mlp(p["mlp"], layer_norm(p["ln2"], x))
+    return x
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Embeddings
+# --------------------------------------------------------------------------------------------------------------------
+def sinusoidal_embedding(t: Array, dim: int, max_period: float = 10_000.0) -> Array:
+    """t [...] (scalar times, e.g. flow time tau in [0, 1]) -> [..., dim] sin/cos features (dim even)."""
+    half = dim // 2
+    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)  # [half]
+    args = jnp.asarray(t, jnp.float32)[..., None] * freqs * 1000.0
+    return jnp.concatenate([jnp.sin(args), jnp.cos(args)], axis=-1)
+
+
+def count_params(params) -> int:
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(params)))
