@@ -152,3 +152,62 @@ def sinusoidal_embedding(t: Array, dim: int, max_period: float = 10_000.0) -> Ar
 
 def count_params(params) -> int:
     return int(sum(x.size for x in jax.tree_util.tree_leaves(params)))
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Rotary position embeddings (RoPE), one or more axes (V-JEPA 2 style: the head dim is split into equal bands, one
+# band per axis, e.g. (t, h, w); band size 2 * ((head_dim // num_axes) // 2); leftover channels are not rotated).
+# Channel pairs (2i, 2i+1) are rotated by pos * base^(-i / (band / 2)).
+# --------------------------------------------------------------------------------------------------------------------
+def rope_band_dim(head_dim: int, num_axes: int) -> int:
+    """Channels per axis band: the largest even number <= head_dim // num_axes."""
+    return 2 * ((head_dim // num_axes) // 2)
+
+
+def rope_tables(positions: Array, head_dim: int, base: float = 10_000.0) -> tuple[Array, Array]:
+    """cos/sin tables for axial RoPE: positions [L, A] -> (cos [L, head_dim], sin [L, head_dim]) float32.
+
+    Band a covers channels [a*b, (a+1)*b), b = rope_band_dim(head_dim, A), and is rotated by positions[:, a]; within a
+    band the pair (2i, 2i+1) turns by pos * base^(-i / (b/2)). Channels past A*b get cos 1, sin 0 (not rotated).
+    """
+    num_axes = positions.shape[-1]
+    b = rope_band_dim(head_dim, num_axes)
+    half = b // 2
+    freqs = base ** (-jnp.arange(half, dtype=jnp.float32) / max(half, 1))  # [b/2]
+    ang = jnp.asarray(positions, jnp.float32)[:, :, None] * freqs  # [L, A, b/2]
+    ang = jnp.repeat(ang.reshape(ang.shape[0], num_axes * half), 2, axis=-1)  # [L, A*b], pairs share an angle
+    rest = head_dim - num_axes * b
+    cos = jnp.concatenate([jnp.cos(ang), jnp.ones((ang.shape[0], rest), jnp.float32)], axis=-1)
+    sin = jnp.concatenate([jnp.sin(ang), jnp.zeros((ang.shape[0], rest), jnp.float32)], axis=-1)
+    return cos, sin
+
+
+def apply_rope(x: Array, cos: Array, sin: Array) -> Array:
+    """x [L, h, dh] rotated pairwise by tables cos/sin [L, dh] (from ``rope_tables``). Returns x's dtype; f32 maths."""
+    xf = x.astype(jnp.float32)
+    pairs = xf.reshape(*x.shape[:-1], x.shape[-1] // 2, 2)
+    rot = jnp.stack([-pairs[..., 1], pairs[..., 0]], axis=-1).reshape(x.shape)  # (x0, x1) -> (-x1, x0)
+    return (xf * cos[:, None, :] + rot * sin[:, None, :]).astype(x.dtype)
+
+
+def rope_nd(x: Array, positions: Array, base: float = 10_000.0) -> Array:
+    """Axial RoPE. x [L, h, dh], positions [L, A] (one column per axis: e.g. (t, row, col)) -> [L, h, dh].
+
+    A token whose position on an axis is 0 is not rotated in that band, so action tokens at (t, 0, 0) get
+    temporal-only RoPE.
+    """
+    cos, sin = rope_tables(positions, x.shape[-1], base)
+    return apply_rope(x, cos, sin)
+
+
+def make_rope(positions: Array, head_dim: int, base: float = 10_000.0) -> Callable[[Array, Array], tuple[Array, Array]]:
+    """Self-attention rope callback for ``attention``/``block``: positions [L, A] for queries and keys alike.
+
+    The cos/sin tables are built once here, so every block reuses them.
+    """
+    cos, sin = rope_tables(positions, head_dim, base)
+
+    def rope(q: Array, k: Array) -> tuple[Array, Array]:
+        return apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+
+    return rope

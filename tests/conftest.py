@@ -1,0 +1,44 @@
+"""Shared test setup: CPU, the persistent compilation cache, and session-scoped env programs (compile once)."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+_CACHE = os.environ.get("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/jvf/jax"))
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+@pytest.fixture(scope="session")
+def env_factory():
+    """envs.make, imported once. All envs share one MJX model and one compiled reset/step program."""
+    import envs
+
+    made = {}
+
+    def get(task="drawer", split="train"):
+        if (task, split) not in made:
+            made[(task, split)] = envs.make(task, split=split)
+        return made[(task, split)]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def reset_step(env_factory):
+    """A reset state and one stepped state of the drawer/train env (compiles the shared reset and step)."""
+    import jax.numpy as jnp
+
+    env = env_factory("drawer", "train")
+    print("\n[jvf tests] compiling the MJX reset and step programs (once per session)...", flush=True)
+    s0 = env.reset(jax.random.PRNGKey(0))
+    s1 = env.step(s0, jnp.zeros(7, jnp.float32))
+    jax.block_until_ready(s1.obs)
+    return env, s0, s1
