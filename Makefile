@@ -32,7 +32,7 @@ demo: $(STAMP)
 bench: bench-env
 
 bench-env: $(STAMP)
-	$(PYTHON) -m experiments.bench_env --out experiments/results/bench_env.json
+	$(PYTHON) -m experiments.bench_env
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -188,7 +188,8 @@ class _Core:
         diverged = info["diverged"] | bad_action | ~finite
         # Roll back to the last finite physics state: a NaN never spreads into the state or the data.
         d = jax.tree_util.tree_map(lambda new, old: jnp.where(finite, new, old), d, d0)
-        ok = tasks.success(self.object_state(d), info["spec"]) & ~diverged
+        in_time = info["step"] < info["episode_steps"]
+        ok = tasks.success(self.object_state(d), info["spec"]) & ~diverged & in_time
         step = info["step"] + 1
         done = ok | diverged | (step >= info["episode_steps"])
         new_info = dict(info, grip_target=grip_t.astype(jnp.float32), step=step, diverged=diverged,

@@ -63,6 +63,7 @@ def _plans(env: TabletopEnv, state, offset):
     grasp_z = jnp.maximum(blk[2], scene.BLOCK_HALF) - 0.004
     bowl = obj.bowl_pos[jnp.clip(b, 0, scene.NUM_BOWLS - 1)] + offset
     other = obj.block_pos[jnp.clip(b, 0, scene.NUM_BLOCKS - 1)] + offset
+    ee = state.obs[:3]
     hx = scene.HANDLE_X - obj.drawer + offset[0]
     hy = offset[1]
     hz = scene.HANDLE_Z + offset[2]
@@ -73,7 +74,7 @@ def _plans(env: TabletopEnv, state, offset):
             _wp([blk[0], blk[1], up], byaw, 1.0, 0.01, 0, 25),
             _wp([blk[0], blk[1], grasp_z], byaw, 1.0, 0.006, 0, 20),
             _wp([blk[0], blk[1], grasp_z], byaw, 0.0, 1.0, 4, 6),
-            _wp([blk[0], blk[1], lift_z], byaw, 0.0, 0.01, 0, 20),
+            _wp([ee[0], ee[1], lift_z], byaw, 0.0, 0.01, 0, 20),  # straight up from where it grasped
         ]
 
     drawer = [
@@ -82,7 +83,7 @@ def _plans(env: TabletopEnv, state, offset):
         _wp([hx, hy, hz], YAW_DRAWER, 0.0, 1.0, 4, 6),
         _wp([scene.HANDLE_X - 0.16, hy, hz], YAW_DRAWER, 0.0, 0.005, 0, 40),
     ]
-    pick = pick_prefix(0.16) + [_wp([blk[0], blk[1], 0.16], byaw, 0.0, 1.0, 100, 100)]
+    pick = pick_prefix(0.16) + [_wp([ee[0], ee[1], 0.16], byaw, 0.0, 1.0, 100, 100)]
     place = pick_prefix(up) + [
         _wp([bowl[0], bowl[1], up], byaw, 0.0, 0.01, 0, 30),
         _wp([bowl[0], bowl[1], 0.045], byaw, 0.0, 0.006, 0, 20),

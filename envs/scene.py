@@ -243,7 +243,7 @@ def scene_xml(*, timestep: float = 0.005) -> str:
     bowls = "".join(_bowl_xml(i) for i in range(NUM_BOWLS))
     act = []
     for j, (kp, fr) in enumerate([(1500, 87), (1500, 87), (1500, 87), (1500, 87), (400, 12), (400, 12), (400, 12)]):
-        act.append(f'<position name="a{j + 1}" joint="robot:panda0_joint{j + 1}" kp="{kp}" kv="{kp // 10}" '
+        act.append(f'<position name="a{j + 1}" joint="robot:panda0_joint{j + 1}" kp="{kp}" kv="{kp // 25}" '
                    f'forcerange="-{fr * 3} {fr * 3}" ctrlrange="-3.2 3.2"/>')
     act.append('<position name="finger_l" joint="robot:panda0_finger_joint1" kp="300" kv="20" '
                'forcerange="-40 40" ctrlrange="0 0.04"/>')

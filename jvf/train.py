@@ -240,6 +240,7 @@ def train_world_model(wm_cfg: wm.WorldModelConfig, opt_cfg: OptimConfig, batches
                 history = [h for h in json.load(f) if h["step"] <= int(state.step)]
     start = int(state.step)
     pending: list[tuple[int, dict]] = []
+    metrics: dict = {}
 
     def flush():
         for s, m in jax.device_get(pending):
@@ -250,15 +251,25 @@ def train_world_model(wm_cfg: wm.WorldModelConfig, opt_cfg: OptimConfig, batches
 
     it = iter(batches)
     bar = tqdm(range(start, num_steps), initial=start, total=num_steps, disable=not progress, desc="world model")
-    last_metrics = None
-    for step in bar:
-        batch = next(it)
-        state, last_metrics = step_fn(state, batch)
-        done = step + 1
-        if done % log_every == 0 or done == num_steps:
-            pending.append((done, last_metrics))
+    done = start
+    for _ in bar:
+        batch = next(it, None)
+        if batch is None:  # the iterator ran dry: log and checkpoint what was done
+            break
+        state, metrics = step_fn(state, batch)
+        done += 1
+        logged = done % log_every == 0 or done == num_steps
+        if logged:
+            pending.append((done, metrics))
             flush()
             bar.set_postfix(loss=f"{history[-1]['loss']:.4f}")
         if done % ckpt_every == 0 or done == num_steps:
-            save_state(ckpt_dir, state, wm_cfg, metrics=history[-1] if history else None)
+            save_state(ckpt_dir, state, wm_cfg, metrics=history[-1] if logged else None)
+    bar.close()
+    if done < num_steps and done > start:
+        if not history or history[-1]["step"] != done:
+            pending.append((done, metrics))
+            flush()
+        if checkpoint.latest_step(ckpt_dir) != done:
+            save_state(ckpt_dir, state, wm_cfg, metrics=history[-1])
     return state

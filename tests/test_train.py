@@ -146,9 +146,11 @@ def test_world_model_loop_logs_checkpoints_and_resumes(tmp_path, uninterrupted):
     assert {"loss", "tf_loss", "rollout_loss", "grad_norm", "lr"} <= set(history[0])
     assert open(os.path.join(out, "loss.png"), "rb").read(8) == b"\x89PNG\r\n\x1a\n"
     assert checkpoint.list_steps(os.path.join(out, "ckpt")) == [2, 3]
-    # resume from step 3 and finish: same result as the uninterrupted 4-step run
-    state = train.train_world_model(WM, OPT, iter(BATCHES[3:]), num_steps=4, key=jax.random.key(0), out_dir=out,
-                                    ckpt_every=2, log_every=1, progress=False)
+    # resume from step 3; the iterator runs dry after one batch, so the loop stops, logs and checkpoints step 4:
+    # the same state as the uninterrupted 4-step run
+    state = train.train_world_model(WM, OPT, iter(BATCHES[3:]), num_steps=10, key=jax.random.key(0), out_dir=out,
+                                    ckpt_every=5, log_every=5, progress=False)
     _assert_states_identical(state, full)
     history = json.load(open(os.path.join(out, "metrics.json")))
     assert [h["step"] for h in history] == [1, 2, 3, 4]
+    assert checkpoint.list_steps(os.path.join(out, "ckpt")) == [2, 3, 4]

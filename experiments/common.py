@@ -1,0 +1,44 @@
+"""Helpers shared by experiment and benchmark scripts: provenance for result files."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+
+import jax
+
+
+def git_revision() -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True).stdout.strip()
+        return rev + ("-dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return os.environ.get("JVF_GIT_REV", "unknown")
+
+
+def provenance() -> dict:
+    dev = jax.devices()[0]
+    return {
+        "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
+        "git_revision": git_revision(),
+        "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "jax": jax.__version__, "python": platform.python_version(),
+        "backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),
+        "num_devices": jax.device_count(), "cpu_count": os.cpu_count(),
+    }
+
+
+def write_json(path: str, payload: dict) -> None:
+    """Write JSON atomically (temp file + rename), creating the folder."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(payload, f, indent=1)
+    os.replace(tmp, path)
+    print(f"[jvf] wrote {path}")
