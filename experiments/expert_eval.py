@@ -57,6 +57,7 @@ def main(argv=None):
     ap.add_argument("--split", default="train")
     ap.add_argument("--tasks", default=",".join(envs.ENV_NAMES))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--configs", default="nominal,noisy", help="expert noise settings to run")
     ap.add_argument("--out", default="experiments/results/expert_success.json")
     args = ap.parse_args(argv)
     results = {}
@@ -65,7 +66,8 @@ def main(argv=None):
         env = envs.make(task, split=args.split)
         if fn is None:
             fn = make_rollout(env, max(envs.core.EPISODE_STEPS.values()))
-        for label, cfg in (("nominal", experts.NOMINAL), ("noisy", experts.NOISY)):
+        for label in args.configs.split(","):
+            cfg = {"nominal": experts.NOMINAL, "noisy": experts.NOISY}[label]
             keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
             t0 = time.time()
             print(f"[expert_eval] {task}/{label}: compiling + running {args.episodes} episodes", flush=True)
