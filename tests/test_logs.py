@@ -74,7 +74,9 @@ def test_round_trip_every_field(tmp_path):
     assert info["env"] == "drawer" and info["split"] == "train" and info["source"] == "plan"
     assert info["reset_key"] == [7, 4294967295]
     assert info["dt"] == 0.1 and info["image_size"] == [16, 16] and info["seed"] == 0
-    assert info["jvf_version"] == __import__("jvf").__version__
+    import jvf
+
+    assert info["jvf_version"] == jvf.__version__
     assert "git_rev" in info
 
     assert log.instruction == {"spec": {"task": "open_drawer", "objects": [0, 2], "colours": ["red", "blue"]},
