@@ -10,7 +10,7 @@ CONFIG  ?= default
 export JAX_COMPILATION_CACHE_DIR ?= $(HOME)/.cache/jvf/jax
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install test demo bench bench-env clean
+.PHONY: install test demo bench bench-env bench-data data expert-eval env-grid clean
 
 $(STAMP): pyproject.toml
 	@echo "[jvf] installing into $(VENV) (first run only)"
@@ -29,7 +29,22 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(PYTHON) -m jvf.plan --env drawer
 
-bench: bench-env
+bench: bench-env bench-data
+
+DATA_DIR ?= data/$(ENV)
+
+data: $(STAMP)
+	$(PYTHON) -m jvf.data generate --env $(ENV) --episodes $(EPISODES) --out $(DATA_DIR)
+
+bench-data: $(STAMP)
+	test -d $(DATA_DIR) || $(PYTHON) -m jvf.data generate --env $(ENV) --episodes 64 --out $(DATA_DIR)
+	$(PYTHON) -m jvf.data bench $(DATA_DIR) --out experiments/results/bench_data.json
+
+expert-eval: $(STAMP)
+	$(PYTHON) -m experiments.expert_eval --episodes 256
+
+env-grid: $(STAMP)
+	MUJOCO_GL=egl $(PYTHON) -m experiments.make_env_grid --size 128
 
 bench-env: $(STAMP)
 	$(PYTHON) -m experiments.bench_env

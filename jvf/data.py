@@ -273,9 +273,9 @@ def _read_manifest(root: Path) -> dict:
                         f"(generate one with `python -m jvf.data generate`)") from None
     except (OSError, json.JSONDecodeError) as e:
         raise DataError(f"manifest {str(path)!r} is unreadable: {e}") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise DataError(f"manifest {str(path)!r} has format {manifest.get('format') if isinstance(manifest, dict) else None!r}, "
-                        f"expected {FORMAT!r}")
+    fmt = manifest.get("format") if isinstance(manifest, dict) else None
+    if fmt != FORMAT:
+        raise DataError(f"manifest {str(path)!r} has format {fmt!r}, expected {FORMAT!r}")
     return manifest
 
 
@@ -323,7 +323,9 @@ def _texts(cfg: GenerateConfig, shard: int, specs: np.ndarray, block_colors: np.
             "instruction": [scene_texts[e][int(instruction[e])] for e in range(len(specs))]}
 
 
-def _check_shard_arrays(arrays: Mapping[str, np.ndarray], T: int, hw: int, where: str) -> int:
+def _check_shard_arrays(arrays: Mapping[str, np.ndarray], T: int, hw: int, where: str, *,
+                        finite: bool = True) -> int:
+    """Dtypes and shapes of every field (and, with ``finite``, no NaN/inf in float fields). -> episodes E."""
     E = None
     dims = {"T1": T + 1, "T": T, "H": hw, "W": hw}
     for name, (dtype, shape) in FIELDS.items():
@@ -335,7 +337,7 @@ def _check_shard_arrays(arrays: Mapping[str, np.ndarray], T: int, hw: int, where
         if str(arr.dtype) != dtype or tuple(arr.shape) != (E, *want):
             raise DataError(f"{where}: field {name!r} has dtype {arr.dtype} shape {tuple(arr.shape)}, expected "
                             f"{dtype} {(E, *want)}")
-        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        if finite and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
             raise DataError(f"{where}: field {name!r} holds non-finite values")
     return int(E)
 
@@ -460,16 +462,23 @@ def _simulate_shard(env, cfg: GenerateConfig, shard: int, on_batch=None) -> dict
     seed_key = jax.random.PRNGKey(cfg.seed)
     shard_key = jax.random.fold_in(seed_key, shard)
     noise = experts.NOMINAL if cfg.expert_noise == "nominal" else experts.NOISY
-    parts = []
-    for start in range(0, E, B):
-        idx = np.arange(start, start + B, dtype=np.int32)  # the last batch is padded; its extra rows are dropped
-        out = fn(env.params, shard_key, jnp.asarray(idx), jnp.int32(SOURCES[cfg.source]),
-                 jnp.float32(noise.waypoint_noise), jnp.float32(noise.action_noise))
+    parts, pending = [], None
+
+    def collect(item):
+        out, n = item
         out = jax.device_get(out)
-        n = min(B, E - start)
         parts.append({k: np.asarray(v)[:n] for k, v in out.items()})
         if on_batch is not None:
             on_batch(n)
+
+    for start in range(0, E, B):
+        idx = np.arange(start, start + B, dtype=np.int32)  # the last batch is padded; its extra rows are dropped
+        out = fn(env.params, shard_key, jnp.asarray(idx), jnp.int32(SOURCES[cfg.source]),
+                 jnp.float32(noise.waypoint_noise), jnp.float32(noise.action_noise))  # dispatched asynchronously
+        if pending is not None:  # copy the previous batch to the host while this one runs
+            collect(pending)
+        pending = (out, min(B, E - start))
+    collect(pending)
     arrays = {k: np.concatenate([p[k] for p in parts], 0) for k in parts[0]}
     arrays["done"] = arrays["done"].astype(bool)
     arrays["episode_index"] = (shard * cfg.shard_episodes + np.arange(E)).astype(np.int64)
@@ -499,8 +508,9 @@ def _log_episodes(cfg: GenerateConfig, arrays: Mapping[str, np.ndarray], texts: 
         path = logs.episode_path(log_dir, source="data", env=cfg.env, split=cfg.split, index=int(g))
         scene_texts = texts["scene_instructions"][e]
         with logs.EpisodeLogWriter(path, info=info, force=True) as w:  # a regenerated shard owns its episodes
-            w.write_instruction({"task": task, "spec": [int(x) for x in spec], "a_color": COLOR_NAMES[int(bcol[spec[1]])],
-                                 "b_color": COLOR_NAMES[int(b_col)]}, texts["instruction"][e])
+            w.write_instruction({"task": task, "spec": [int(x) for x in spec],
+                                 "a_color": COLOR_NAMES[int(bcol[spec[1]])], "b_color": COLOR_NAMES[int(b_col)]},
+                                texts["instruction"][e])
             T = arrays["actions"].shape[1]
             own = int(arrays["instruction"][e])
             for t in range(T + 1):
@@ -546,11 +556,18 @@ def generate(cfg: GenerateConfig, out: str | os.PathLike, *, force: bool = False
     if log_fraction > 0 and log_dir is None:
         raise DataError("log_dir is required when log_fraction > 0")
     root = Path(out)
+    if root.exists() and not root.is_dir():
+        raise DataError(f"out={str(root)!r} exists and is not a directory")
     root.mkdir(parents=True, exist_ok=True)
     cfg_json = cfg.to_json()
     manifest = None
     if (root / MANIFEST).exists():
-        old = _read_manifest(root)
+        try:
+            old = _read_manifest(root)
+        except DataError:
+            if not force:
+                raise
+            old = {"config": {}}
         diff = _config_diff(old.get("config", {}), cfg_json)
         if diff and not force:
             raise DataError(f"{str(root)!r} holds a dataset with a different config ({'; '.join(diff)}); use a new "
@@ -563,7 +580,8 @@ def generate(cfg: GenerateConfig, out: str | os.PathLike, *, force: bool = False
         _clear_dataset(root)
     # Leftovers of a killed run: temp dirs/files, shard dirs that never made it into the manifest, listed shards
     # whose directory was removed.
-    listed = {s["name"]: s for s in (manifest or {}).get("shards", []) if (root / s["name"]).is_dir()}
+    listed = {s["name"]: s for s in (manifest or {}).get("shards", [])
+              if all((root / s["name"] / f).is_file() for f in s["sha256"])}
     for p in list(root.iterdir()):
         if p.name.startswith(TMP_PREFIX) or (p.name.startswith("shard_") and p.name not in listed):
             shutil.rmtree(p) if p.is_dir() else p.unlink()
@@ -578,8 +596,9 @@ def generate(cfg: GenerateConfig, out: str | os.PathLike, *, force: bool = False
                        "episode_steps": cfg.num_steps, "control_dt": envs.CONTROL_DT,
                        "image_size": [cfg.image_size, cfg.image_size], "camera": cfg.camera,
                        "instructions": envs.ALL_SPECS.tolist()},
-        "fields": {k: {"dtype": d, "shape": ["E", *[s if isinstance(s, int) else s for s in shp]]}
-                   for k, (d, shp) in FIELDS.items()},
+        "fields": {k: {"dtype": d, "shape": ["E", *shp]} for k, (d, shp) in FIELDS.items()},
+        "fields_note": "E = episodes of the shard, T1 = steps + 1 (states s_0..s_T), T = steps (actions), H = W = "
+                       "image size; success[..., j] is instruction env_config.instructions[j]",
         "seed": cfg.seed, "split": cfg.split,
         "git_revision": _git_revision(), "command": command if command is not None else [sys.executable, *sys.argv],
         "created_utc": (manifest or {}).get("created_utc", _now()),
@@ -617,7 +636,8 @@ def generate(cfg: GenerateConfig, out: str | os.PathLike, *, force: bool = False
                            arrays["instruction"])
             if log_fraction > 0:
                 _log_episodes(cfg, arrays, texts, Path(log_dir), float(log_fraction), root)
-            entry = _commit_shard(root, i, arrays, texts)
+            entry = dict(_commit_shard(root, i, arrays, texts), git_revision=manifest["git_revision"],
+                         written_utc=_now())
             manifest["shards"] = sorted([*manifest["shards"], entry], key=lambda s: s["index"])
             manifest["counts"] = _counts(manifest)
             _write_manifest(root, manifest)
@@ -664,7 +684,7 @@ class Dataset:
                     arrays[field] = np.load(d / f"{field}.npy", mmap_mode="r", allow_pickle=False)
                 except (OSError, ValueError) as e:
                     raise DataError(f"{where}: file '{field}.npy' is unreadable: {e}") from None
-            E = _check_shard_arrays_lazy(arrays, self.steps, self.image_size, where)
+            E = _check_shard_arrays(arrays, self.steps, self.image_size, where, finite=False)
             if E != entry["episodes"]:
                 raise DataError(f"{where}: holds {E} episodes, the manifest says {entry['episodes']}")
             with open(d / TEXTS) as f:
@@ -843,20 +863,6 @@ class Dataset:
         sampler = getattr(self, kind)
         while True:
             yield sampler(rng, batch, **kwargs)
-
-
-def _check_shard_arrays_lazy(arrays, T, hw, where):
-    """Like _check_shard_arrays, without reading the data (no finiteness scan over memory maps)."""
-    E = None
-    dims = {"T1": T + 1, "T": T, "H": hw, "W": hw}
-    for name, (dtype, shape) in FIELDS.items():
-        arr = arrays[name]
-        want = tuple(dims.get(d, d) for d in shape)
-        E = arr.shape[0] if E is None else E
-        if str(arr.dtype) != dtype or tuple(arr.shape) != (E, *want):
-            raise DataError(f"{where}: field {name!r} has dtype {arr.dtype} shape {tuple(arr.shape)}, expected "
-                            f"{dtype} {(E, *want)}")
-    return int(E)
 
 
 def bench_loader(root: str | os.PathLike, *, batch: int = 64, window: int = 8, horizon: int = 8, iters: int = 20,
