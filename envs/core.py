@@ -20,7 +20,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
@@ -87,7 +86,7 @@ class _Core:
         bowl_color = self._random_subset(k_bcol, p["colors"], p["num_colors"], scene.NUM_BOWLS)
         side = p["side"]
         cells = jnp.array([[x, y] for x in (0.33, 0.41) for y in (0.22, 0.14, 0.06)], jnp.float32)  # [6, 2]
-        cells = cells * jnp.array([1.0, 1.0]) * jnp.stack([jnp.float32(1.0), side])
+        cells = cells * jnp.stack([jnp.float32(1.0), side])  # mirror y for the held-out layout
         pick = jax.random.permutation(k_cells, 6)[:scene.NUM_BLOCKS]
         block_xy = cells[pick] + jax.random.uniform(k_jit, (scene.NUM_BLOCKS, 2), minval=-0.012, maxval=0.012)
         bowl_cells = jnp.array([[0.33, 0.11], [0.43, 0.21]], jnp.float32) * jnp.stack([jnp.float32(1.0), -side])

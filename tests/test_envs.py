@@ -53,15 +53,20 @@ def test_reset_step_every_env_and_split(reset_step, env_factory, task, split):
 
 
 def test_programs_compile_once(reset_step, env_factory):
+    """Every task and split runs through the SAME compiled reset and step (other test modules may have added
+    programs for other argument types before this one runs, so count growth, not absolute size)."""
     env, _, _ = reset_step
     core = env.core
+    s = env.reset(jax.random.PRNGKey(1))
+    env.step(s, jnp.zeros(7, jnp.float32))
     n_reset, n_step = core.reset._cache_size(), core.step._cache_size()
     for task in envs.ENV_NAMES:
-        e = env_factory(task, "heldout_light")
-        s = e.reset(jax.random.PRNGKey(3))
-        e.step(s, jnp.zeros(7, jnp.float32))
-    assert core.reset._cache_size() == n_reset == 1
-    assert core.step._cache_size() == n_step == 1
+        for split in envs.SCENE_SPLITS:
+            e = env_factory(task, split)
+            s = e.reset(jax.random.PRNGKey(3))
+            e.step(s, jnp.zeros(7, jnp.float32))
+    assert core.reset._cache_size() == n_reset
+    assert core.step._cache_size() == n_step
 
 
 def test_determinism(reset_step):
