@@ -27,6 +27,7 @@ from envs.core import ACTION_HIGH, ACTION_LOW, TabletopEnv
 
 MAX_PHASES = 9
 YAW_DRAWER = float(np.pi / 2)
+CARRY_SPEED = 0.03  # m per control step while holding something
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,7 +118,11 @@ def expert_act(env: TabletopEnv, state, pstate, key, cfg: ExpertConfig = NOMINAL
     tgt_euler = jnp.stack([jnp.float32(0.0), jnp.float32(0.0), tgt_yaw])
     err_rot = tgt_euler - s[3:6]
     err_rot = (err_rot + jnp.pi) % (2 * jnp.pi) - jnp.pi
-    a = jnp.concatenate([cfg.gain * err_pos, cfg.gain * err_rot, (tgt_grip - state.info["grip_target"])[None]])
+    dpos = cfg.gain * err_pos
+    # Carry gently: while the gripper is closed, cap the translation speed so the block does not slip out.
+    cap = jnp.where(tgt_grip < 0.5, CARRY_SPEED, ACTION_HIGH[0])
+    dpos = dpos * jnp.minimum(1.0, cap / (jnp.linalg.norm(dpos) + 1e-9))
+    a = jnp.concatenate([dpos, cfg.gain * err_rot, (tgt_grip - state.info["grip_target"])[None]])
     a = a + cfg.action_noise * jnp.asarray(ACTION_HIGH) * jax.random.normal(key, (7,))
     a = jnp.clip(a, ACTION_LOW, ACTION_HIGH)
     reached = (jnp.linalg.norm(err_pos) < tol[task, ph]) & (jnp.max(jnp.abs(err_rot)) < 0.08)

@@ -203,7 +203,9 @@ def _pairs_xml() -> str:
         for j in range(i + 1, NUM_BLOCKS):
             rows.append(f'<pair geom1="block{i}" geom2="block{j}" condim="3" friction="1.0 1.0 0.005 0.0001 0.0001"/>')
         for pad in ("pad_left", "pad_right"):
-            rows.append(f'<pair geom1="{pad}" geom2="block{i}" condim="3" friction="1.5 1.5 0.005 0.0001 0.0001"/>')
+            # solref 0.01 (= 2 dt): stiffer pad contacts stop the held block from creeping out of the grasp.
+            rows.append(f'<pair geom1="{pad}" geom2="block{i}" condim="3" solref="0.01 1" '
+                        f'friction="1.5 1.5 0.005 0.0001 0.0001"/>')
     for pad in ("pad_left", "pad_right"):
         rows.append(f'<pair geom1="{pad}" geom2="handle" condim="3" friction="1.0 1.0 0.005 0.0001 0.0001"/>')
     return "\n    ".join(rows)
@@ -245,9 +247,9 @@ def scene_xml(*, timestep: float = 0.005) -> str:
     for j, (kp, fr) in enumerate([(1500, 87), (1500, 87), (1500, 87), (1500, 87), (400, 12), (400, 12), (400, 12)]):
         act.append(f'<position name="a{j + 1}" joint="robot:panda0_joint{j + 1}" kp="{kp}" kv="{kp // 25}" '
                    f'forcerange="-{fr * 3} {fr * 3}" ctrlrange="-3.2 3.2"/>')
-    act.append('<position name="finger_l" joint="robot:panda0_finger_joint1" kp="300" kv="20" '
+    act.append('<position name="finger_l" joint="robot:panda0_finger_joint1" kp="800" kv="20" '
                'forcerange="-40 40" ctrlrange="0 0.04"/>')
-    act.append('<position name="finger_r" joint="robot:panda0_finger_joint2" kp="300" kv="20" '
+    act.append('<position name="finger_r" joint="robot:panda0_finger_joint2" kp="800" kv="20" '
                'forcerange="-40 40" ctrlrange="0 0.04"/>')
     acts = "\n    ".join(act)
     return f"""<mujoco model="jvf_tabletop">

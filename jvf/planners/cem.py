@@ -1,0 +1,125 @@
+"""CEM over action chunks (V-JEPA 2-AC style; B1 with the image objective).
+
+A diagonal Gaussian over [H, 7] chunks. Each iteration (``lax.scan``): sample K chunks, clip per dimension to
++-bounds (xyz to +-xyz_clip, rotation to +-ACTION_HIGH[3:6], gripper to +-1; rotation set to 0 if fix_rotation),
+evaluate all K with ONE vmapped rollout, take the top ``elites`` (non-finite scores are masked to -inf and never
+count as elites), refit mean/std to the elites, blend with momentum (new = m * old + (1 - m) * fit), floor std at
+min_std. The returned chunk is the final mean (clipped). Momentum follows V-JEPA 2-AC (notebooks/utils/mpc_utils.py):
+m = 0 means "take the elite fit". Differences from it: one momentum pair for all dims (no separate gripper momenta),
+gripper clipped to +-action_high[6] (theirs +-0.75), a single init_std, a min_std floor, no gripper rounding.
+
+info: "scores" [K] of the LAST iteration; "chosen" = K (the final mean, appended as candidate K) or -1 on fallback;
+"chosen_score" = objective at the final mean; "final_std" [H, 7]; "iteration_best" [iterations]. Fallback (hold
+chunk) when the final mean's score is non-finite (e.g. every candidate scored NaN).
+
+Warm start: planner_state = {"mean": [H, 7]} holds the previous final mean SHIFTED by one step (row i <- row i+1, the
+last row zero), used as the next call's initial mean; std always restarts at init_std. ``init_state(cfg)`` = zeros.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from jvf.planners import common
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class CEMConfig:
+    K: int = 256
+    iterations: int = 10
+    elites: int = 32
+    momentum_mean: float = 0.0
+    momentum_std: float = 0.0
+    init_std: float = 0.05
+    min_std: float = 1e-4
+    xyz_clip: float = common.ACTION_HIGH[0]
+    fix_rotation: bool = True
+    objective: str = "image"
+    H: int = 8
+    action_high: tuple = common.ACTION_HIGH  # per-dim bounds; xyz_clip overrides the first three
+
+    def __post_init__(self):
+        if self.objective not in common.OBJECTIVES:
+            raise ValueError(f"objective must be one of {common.OBJECTIVES}, got {self.objective!r}")
+        if not 1 <= self.elites <= self.K:
+            raise ValueError(f"need 1 <= elites <= K, got elites={self.elites}, K={self.K}")
+        if self.iterations < 1 or self.H < 1:
+            raise ValueError("iterations and H must be >= 1")
+        if not (0.0 <= self.momentum_mean < 1.0 and 0.0 <= self.momentum_std < 1.0):
+            raise ValueError("momenta must be in [0, 1)")
+        if self.init_std <= 0 or self.min_std < 0 or self.xyz_clip <= 0:
+            raise ValueError("init_std and xyz_clip must be > 0, min_std >= 0")
+        if len(self.action_high) != common.ACTION_DIM:
+            raise ValueError(f"action_high must have {common.ACTION_DIM} entries")
+
+
+def init_state(cfg: CEMConfig) -> dict:
+    return {"mean": jnp.zeros((cfg.H, common.ACTION_DIM), jnp.float32)}
+
+
+def _bounds(cfg: CEMConfig) -> Array:
+    hi = jnp.asarray(cfg.action_high, jnp.float32)
+    return hi.at[:3].set(cfg.xyz_clip)  # [7]
+
+
+def _clip(cfg: CEMConfig, u: Array) -> Array:
+    hi = _bounds(cfg)
+    u = jnp.clip(u, -hi, hi)
+    if cfg.fix_rotation:
+        u = u.at[..., 3:6].set(0.0)
+    return u
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def plan(cfg: CEMConfig, models: common.Models, planner_state: dict, obs: dict, goal, key: Array):
+    """-> (chunk [H, 7], planner_state {"mean": [H, 7]} shifted, info)."""
+    common.check_obs(obs)
+    if planner_state["mean"].shape != (cfg.H, common.ACTION_DIM):
+        raise ValueError(f"planner_state['mean'] must be {(cfg.H, common.ACTION_DIM)}, "
+                         f"got {planner_state['mean'].shape}")
+    z, s = obs["z"], obs["s"]
+    f = common.objective_fn(models, cfg.objective, goal)  # z_hat [H, N, D] -> []
+    mean0 = _clip(cfg, planner_state["mean"].astype(jnp.float32))
+    std0 = jnp.full((cfg.H, common.ACTION_DIM), cfg.init_std, jnp.float32)
+
+    def it(carry, k):
+        mean, std = carry
+        eps = jax.random.normal(k, (cfg.K, cfg.H, common.ACTION_DIM), jnp.float32)
+        u = _clip(cfg, mean + std * eps)  # [K, H, 7]
+        scores = jax.vmap(f)(common.rollout_all(models, z, s, u))  # [K]
+        m = common.masked(scores)
+        top, idx = jax.lax.top_k(m, cfg.elites)  # [E]
+        w = jnp.isfinite(top).astype(jnp.float32)  # [E] only finite elites count
+        nw = jnp.sum(w)
+        el = u[idx]  # [E, H, 7]
+        fit_mean = jnp.einsum("e,ehm->hm", w, el) / jnp.maximum(nw, 1.0)
+        fit_std = jnp.sqrt(jnp.einsum("e,ehm->hm", w, (el - fit_mean) ** 2) / jnp.maximum(nw, 1.0))
+        ok = nw > 0
+        new_mean = jnp.where(ok, cfg.momentum_mean * mean + (1 - cfg.momentum_mean) * fit_mean, mean)
+        new_std = jnp.where(ok, cfg.momentum_std * std + (1 - cfg.momentum_std) * fit_std, std)
+        new_std = jnp.maximum(new_std, cfg.min_std)
+        return (_clip(cfg, new_mean), new_std), (scores, u)
+
+    keys = jax.random.split(key, cfg.iterations)
+    (mean, std), (all_scores, all_u) = jax.lax.scan(it, (mean0, std0), keys)
+    scores, u_last = all_scores[-1], all_u[-1]  # [K], [K, H, 7]
+    mean_score = f(models.rollout(models.params, z, s, mean))
+    fallback = ~jnp.isfinite(mean_score)
+    # candidates reported = last iteration's K plus the final mean (index K); the mean is the chunk unless non-finite
+    u_all = jnp.concatenate([u_last, mean[None]], 0)  # [K+1, H, 7]
+    sc = jnp.concatenate([scores, mean_score[None]], 0)  # [K+1]
+    chunk, info = common.finalize(models, obs, goal, cfg.H, u_all, sc, jnp.int32(cfg.K), fallback, cfg.objective,
+                                  {"final_std": std, "iteration_best": jnp.max(common.masked(all_scores), axis=1)})
+    info["scores"] = scores  # [K] of the last iteration
+    shifted = jnp.concatenate([mean[1:], jnp.zeros((1, common.ACTION_DIM), jnp.float32)], 0)  # warm start
+    return chunk, {"mean": shifted}, info
+
+
+def make_planner(cfg: CEMConfig):
+    """-> plan(models, planner_state, obs, goal, key) with the common signature."""
+    return functools.partial(plan, cfg)

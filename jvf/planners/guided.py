@@ -1,0 +1,79 @@
+"""Guided sampling (Ours-B): K samples from ``models.guided_propose`` steered by
+guide_fn(u, tau) = objective(rollout(z, s, u)) (gradient through world model and value; the proposer replaces
+non-finite gradients by zero, as jvf.flow.sample_guided does), then NaN-safe selection among the K exactly as in
+``select``. planner_state passes through. info adds "guide_grad" [S, H, 7] (the chosen sample's gradients, if the
+proposer reports "grad"), "guide_u_tau" [S, H, 7] (the points they were taken at) and "num_nonfinite" (summed over K, if reported).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from jvf.planners import common
+from jvf.planners.select import score_candidates
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class GuidedConfig:
+    K: int = 16
+    H: int = 8
+    num_steps: int = 10
+    alpha_schedule: Any = 1.0  # jvf.flow.AlphaSchedule, a float, or a hashable callable tau -> alpha
+    at_clean_estimate: bool = False
+    temperature: float | None = None
+    disagreement_penalty: float = 0.0
+    objective: str = "terminal"  # used both for guidance and for the final selection ("image" works too)
+
+    def __post_init__(self):
+        if self.K < 1 or self.H < 1 or self.num_steps < 1:
+            raise ValueError("K, H and num_steps must be >= 1")
+        if self.temperature is not None and not self.temperature > 0:
+            raise ValueError(f"temperature must be None or > 0, got {self.temperature}")
+        if self.objective not in common.OBJECTIVES:
+            raise ValueError(f"objective must be one of {common.OBJECTIVES}, got {self.objective!r}")
+        hash(self.alpha_schedule)  # must be static
+
+
+def init_state(cfg: GuidedConfig) -> dict:
+    return {}
+
+
+def make_guide_fn(models: common.Models, objective: str, obs: dict, goal):
+    """-> guide_fn(u [H, 7], tau []) -> [] = objective(rollout(z, s, u)) (tau unused)."""
+    f = common.objective_fn(models, objective, goal)
+    return lambda u, tau: f(models.rollout(models.params, obs["z"], obs["s"], u)).astype(jnp.float32)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def plan(cfg: GuidedConfig, models: common.Models, planner_state: dict, obs: dict, goal, key: Array):
+    common.check_obs(obs)
+    if models.guided_propose is None:
+        raise ValueError("guided needs models.guided_propose")
+    guide_fn = make_guide_fn(models, cfg.objective, obs, goal)
+    k_prop, k_sel = jax.random.split(key)
+    keys = jax.random.split(k_prop, cfg.K)
+    u, ginfo = jax.vmap(lambda k: models.guided_propose(models.params, k, obs["z"], obs["s"], guide_fn,
+                                                         cfg.num_steps, cfg.alpha_schedule,
+                                                         cfg.at_clean_estimate))(keys)  # [K, H, 7]
+    common.check_H(u, cfg.H, "guided_propose")
+    scores, _ = score_candidates(models, cfg.objective, cfg.disagreement_penalty, obs, goal, u)
+    idx, fallback = common.choose(scores, k_sel, cfg.temperature)
+    extra = {}
+    if isinstance(ginfo, dict) and "grad" in ginfo:
+        extra["guide_grad"] = ginfo["grad"][idx]
+    if isinstance(ginfo, dict) and "u_tau" in ginfo:
+        extra["guide_u_tau"] = ginfo["u_tau"][idx]
+    if isinstance(ginfo, dict) and "num_nonfinite" in ginfo:
+        extra["num_nonfinite"] = jnp.sum(ginfo["num_nonfinite"])
+    chunk, info = common.finalize(models, obs, goal, cfg.H, u, scores, idx, fallback, cfg.objective, extra)
+    return chunk, planner_state, info
+
+
+def make_planner(cfg: GuidedConfig):
+    return functools.partial(plan, cfg)

@@ -1,0 +1,245 @@
+"""Planners on a toy differentiable world with a known optimum (+ one shape test on tiny real jvf modules).
+
+Toy world: z in R^{1x2}; z_{t+1} = z_t + A u_t[:2]; terminal = -||z_H - target||^2. Any chunk with
+A sum_t u_t[:2] = target - z_0 is optimal (score 0); we test that the imagined z_H reaches the target.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jvf import planners as P
+from jvf.planners import cem, common, guided, select
+
+H = 4
+A = jnp.array([[1.0, 0.5], [0.0, 1.0]], jnp.float32)
+Z0 = jnp.array([[0.1, -0.2]], jnp.float32)  # [N=1, D=2]
+S0 = jnp.zeros((7,), jnp.float32)
+TARGET = jnp.array([[0.7, -0.6]], jnp.float32)  # needs sum u[:2] = A^-1 (0.6, -0.4) = (0.8, -0.4)
+OBS = {"z": Z0, "s": S0}
+WIDE = (1.0,) * 7
+
+
+def toy_rollout(p, z, s, u):  # z [1, 2], u [H, 7] -> [H, 1, 2]
+    def step(zc, a):
+        zn = zc + (p["A"] @ a[:2])[None]
+        return zn, zn
+    return jax.lax.scan(step, z, u)[1]
+
+
+def toy_terminal(p, z, goal):  # -> []
+    return -jnp.sum((z - goal) ** 2)
+
+
+def toy_trajectory(p, z_hat, goal):
+    return toy_terminal(p, z_hat[-1], goal)
+
+
+def toy_propose(p, key, z, s):  # Gaussian centred at zero (optimum is 0.2,-0.1 per step), std 0.3 covers it
+    return 0.3 * jax.random.normal(key, (H, 7))
+
+
+def toy_guided_propose(p, key, z, s, guide_fn, num_steps, alpha, at_clean_estimate):
+    """Noise-start gradient ascent u += alpha/S * g, with non-finite g -> 0; records the g used and the points."""
+    u0 = toy_propose(p, key, z, s)
+
+    def step(u, i):
+        tau = i / num_steps
+        g = jax.grad(guide_fn)(u, tau)
+        g = jnp.where(jnp.all(jnp.isfinite(g)), g, 0.0)
+        return u + alpha / num_steps * g, (u, g)
+
+    u, (pts, gs) = jax.lax.scan(step, u0, jnp.arange(num_steps, dtype=jnp.float32))
+    return u, {"grad": gs, "u_tau": pts, "num_nonfinite": jnp.int32(0)}
+
+
+PARAMS = {"A": A}
+MODELS = P.Models(PARAMS, toy_rollout, toy_terminal, toy_trajectory, toy_propose, toy_guided_propose)
+
+
+def nan_near_target(p, z, goal):  # NaN for the best candidates (within 0.5 of the target)
+    sc = toy_terminal(p, z, goal)
+    return jnp.where(sc > -0.25, jnp.nan, sc)
+
+
+def all_nan(p, z, goal):
+    return jnp.full((), jnp.nan)
+
+
+NAN_MODELS = P.Models(PARAMS, toy_rollout, nan_near_target, None, toy_propose, toy_guided_propose)
+ALLNAN_MODELS = P.Models(PARAMS, toy_rollout, all_nan, None, toy_propose, toy_guided_propose)
+
+CEM_T = P.CEMConfig(K=128, iterations=8, elites=16, init_std=0.3, xyz_clip=1.0, action_high=WIDE,
+                    fix_rotation=True, objective="terminal", H=H, momentum_mean=0.1, momentum_std=0.1)
+CEM_I = P.CEMConfig(K=128, iterations=8, elites=16, init_std=0.3, xyz_clip=1.0, action_high=WIDE,
+                    objective="image", H=H)
+SEL = P.SelectConfig(K=512, H=H)
+GUI = P.GuidedConfig(K=4, H=H, num_steps=20, alpha_schedule=2.0)
+KEY = jax.random.PRNGKey(0)
+
+
+def z_final(u):
+    return toy_rollout(PARAMS, Z0, S0, u)[-1]
+
+
+def err(u):
+    return float(jnp.linalg.norm(z_final(u) - TARGET))
+
+
+@pytest.fixture(scope="module")
+def runs():
+    out = {}
+    out["cem_t"] = cem.plan(CEM_T, MODELS, cem.init_state(CEM_T), OBS, TARGET, KEY)
+    out["cem_i"] = cem.plan(CEM_I, MODELS, cem.init_state(CEM_I), OBS, TARGET, KEY)
+    out["sel"] = select.plan(SEL, MODELS, {}, OBS, TARGET, KEY)
+    out["gui"] = guided.plan(GUI, MODELS, {}, OBS, TARGET, KEY)
+    return out
+
+
+def test_action_bounds_match_envs():
+    from envs import core
+    np.testing.assert_allclose(np.asarray(common.ACTION_HIGH), core.ACTION_HIGH)
+
+
+def test_cem_terminal_reaches_optimum(runs):
+    chunk, state, info = runs["cem_t"]
+    assert chunk.shape == (H, 7) and not bool(info["fallback"])
+    assert err(chunk) < 0.05, err(chunk)
+    assert np.all(np.asarray(chunk[:, 3:6]) == 0.0)  # fix_rotation
+    assert info["scores"].shape == (CEM_T.K,) and info["predicted_values"].shape == (H,)
+    np.testing.assert_allclose(info["predicted_values"][-1], toy_terminal(PARAMS, z_final(chunk), TARGET), rtol=1e-5)
+    assert float(info["iteration_best"][-1]) >= float(info["iteration_best"][0])
+
+
+def test_cem_image_objective_reaches_goal_latent(runs):
+    chunk, _, info = runs["cem_i"]
+    assert err(chunk) < 0.05, err(chunk)
+    assert float(info["chosen_score"]) > -0.03
+
+
+def test_cem_clips_xyz():
+    cfg = P.CEMConfig(K=64, iterations=3, elites=8, init_std=0.3, xyz_clip=0.05, objective="terminal", H=H)
+    chunk, _, _ = cem.plan(cfg, MODELS, cem.init_state(cfg), OBS, TARGET, KEY)
+    assert float(jnp.max(jnp.abs(chunk[:, :3]))) <= 0.05 + 1e-7
+    assert float(jnp.max(jnp.abs(chunk[:, 6]))) <= 1.0
+
+
+def test_select_beats_prior_and_nears_optimum(runs):
+    chunk, _, info = runs["sel"]
+    assert err(chunk) < 0.2, err(chunk)
+    assert err(chunk) < err(jnp.zeros((H, 7)))  # better than the proposer's centre
+    assert int(info["chosen"]) == int(jnp.argmax(info["scores"]))
+    np.testing.assert_allclose(info["chosen_score"], jnp.max(info["scores"]))
+
+
+def test_select_softmax_temperature_is_valid():
+    cfg = P.SelectConfig(K=64, H=H, temperature=0.01)
+    chunk, _, info = select.plan(cfg, MODELS, {}, OBS, TARGET, KEY)
+    assert 0 <= int(info["chosen"]) < 64 and np.isfinite(float(info["chosen_score"]))
+
+
+def test_guided_reaches_optimum(runs):
+    chunk, _, info = runs["gui"]
+    assert err(chunk) < 0.05, err(chunk)
+    assert info["guide_grad"].shape == (GUI.num_steps, H, 7)
+
+
+def test_guided_gradient_matches_finite_difference(runs):
+    _, _, info = runs["gui"]
+    guide_fn = jax.jit(guided.make_guide_fn(MODELS, "terminal", OBS, TARGET))
+    u = np.asarray(info["guide_u_tau"][0], np.float64)
+    g = np.asarray(info["guide_grad"][0])
+    eps = 1e-3
+    fd = np.zeros_like(u)
+    for t in range(H):
+        for j in range(7):
+            d = np.zeros_like(u)
+            d[t, j] = eps
+            fp = float(guide_fn(jnp.asarray(u + d, jnp.float32), 0.0))
+            fm = float(guide_fn(jnp.asarray(u - d, jnp.float32), 0.0))
+            fd[t, j] = (fp - fm) / (2 * eps)
+    np.testing.assert_allclose(g, fd, atol=2e-3)
+    assert np.abs(g).max() > 0.1  # not trivially zero
+
+
+def test_nan_candidates_never_chosen():
+    chunk, _, info = select.plan(SEL, NAN_MODELS, {}, OBS, TARGET, KEY)
+    sc = np.asarray(info["scores"])
+    assert np.isnan(sc).any() and np.isfinite(sc).any()
+    c = int(info["chosen"])
+    assert np.isfinite(sc[c]) and not bool(info["fallback"])
+    assert float(info["chosen_score"]) == np.nanmax(sc)
+    assert float(toy_terminal(PARAMS, z_final(chunk), TARGET)) <= -0.25  # not from the NaN region
+    # CEM: NaN elites are never used; still returns a finite, non-fallback mean
+    cchunk, _, cinfo = cem.plan(CEM_T, NAN_MODELS, cem.init_state(CEM_T), OBS, TARGET, KEY)
+    assert np.all(np.isfinite(np.asarray(cchunk)))
+
+
+def test_all_nan_falls_back_to_hold():
+    for plan_fn, cfg, st in ((select.plan, SEL, {}), (guided.plan, GUI, {}),
+                             (cem.plan, CEM_T, cem.init_state(CEM_T))):
+        chunk, _, info = plan_fn(cfg, ALLNAN_MODELS, st, OBS, TARGET, KEY)
+        assert bool(info["fallback"]), type(cfg).__name__
+        np.testing.assert_array_equal(np.asarray(chunk), np.zeros((H, 7)))
+        assert int(info["chosen"]) == -1
+
+
+def test_determinism_no_recompile_and_warm_start(runs):
+    plan = P.make_planner(CEM_T)
+    st0 = P.init_state(CEM_T)
+    c1, st1, _ = plan(MODELS, st0, OBS, TARGET, KEY)
+    n = cem.plan._cache_size()
+    c2, _, _ = plan(MODELS, st0, OBS, TARGET, KEY)
+    np.testing.assert_array_equal(np.asarray(c1), np.asarray(c2))
+    # new key, new obs, warm state, new params: same program
+    obs2 = {"z": Z0 + 0.05, "s": S0}
+    models2 = P.Models({"A": A * 1.1}, *MODELS.tree_flatten()[1])
+    c3, st3, _ = plan(models2, st1, obs2, TARGET, jax.random.PRNGKey(1))
+    assert cem.plan._cache_size() == n
+    # warm start: state holds the final mean shifted by one step, last row zero
+    np.testing.assert_allclose(np.asarray(st1["mean"][:-1]), np.asarray(c1[1:]), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(st1["mean"][-1]), np.zeros(7))
+    s1, _, _ = select.plan(SEL, MODELS, {}, OBS, TARGET, KEY)
+    m = select.plan._cache_size()
+    s2, _, _ = select.plan(SEL, MODELS, {}, obs2, TARGET, jax.random.PRNGKey(3))
+    assert select.plan._cache_size() == m
+    np.testing.assert_array_equal(np.asarray(s1), np.asarray(runs["sel"][0]))
+
+
+def test_bad_configs_and_shapes():
+    with pytest.raises(ValueError):
+        P.CEMConfig(K=4, elites=8)
+    with pytest.raises(ValueError):
+        P.CEMConfig(objective="nope")
+    with pytest.raises(ValueError):
+        P.SelectConfig(temperature=0.0)
+    with pytest.raises(ValueError):
+        P.GuidedConfig(num_steps=0)
+    with pytest.raises(ValueError):
+        select.plan(P.SelectConfig(K=4, H=H + 1), MODELS, {}, OBS, TARGET, KEY)  # propose returns H, not H+1
+    with pytest.raises(ValueError):
+        cem.plan(CEM_T, MODELS, cem.init_state(CEM_T), {"z": Z0[0], "s": S0}, TARGET, KEY)
+    with pytest.raises(ValueError):
+        P.make_planner("cem")
+
+
+def test_real_jvf_models_shapes():
+    from jvf import flow, value, world_model
+    N, D, Hr = 4, 8, 4
+    wcfg = world_model.WorldModelConfig(grid=(2, 2), embed_dim=D, width=16, depth=1, heads=2, max_steps=Hr)
+    fcfg = flow.FlowConfig(H=Hr, z_tokens=N, z_dim=D, width=16, depth=1, heads=2)
+    vcfg = value.ValueConfig(num_tokens=N, token_dim=D, horizon=Hr, td_horizon=2, width=16, heads=2, num_queries=2,
+                             head_hidden=16, action_embed=4, ensemble_size=3, cql_num_samples=2)
+    k1, k2, k3 = jax.random.split(KEY, 3)
+    models = P.from_jvf(world_model.init(k1, wcfg), wcfg, value.init(k2, vcfg), vcfg, flow.init(k3, fcfg), fcfg,
+                        flow_steps=2)
+    obs = {"z": jax.random.normal(k1, (N, D)), "s": jnp.zeros((7,))}
+    c = jax.random.normal(k2, (vcfg.text_dim,))
+    chunk, _, info = select.plan(P.SelectConfig(K=4, H=Hr, disagreement_penalty=0.1), models, {}, obs, c, KEY)
+    assert chunk.shape == (Hr, 7) and info["scores"].shape == (4,) and info["predicted_values"].shape == (Hr,)
+    assert np.all(np.isfinite(np.asarray(info["scores"])))
+    cc = P.CEMConfig(K=8, iterations=2, elites=2, objective="trajectory", H=Hr)
+    chunk, st, info = cem.plan(cc, models, cem.init_state(cc), obs, c, KEY)
+    assert chunk.shape == (Hr, 7) and st["mean"].shape == (Hr, 7) and np.isfinite(float(info["chosen_score"]))
