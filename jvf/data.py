@@ -108,6 +108,7 @@ MIX_EXPERT_PROB = 0.5
 STATE_DIM = 7
 ACTION_DIM = 7
 NUM_INSTRUCTIONS = 16
+OBJECT_DIM = 10
 
 # name -> (dtype, shape after the episode axis; "T1" = T + 1 steps, "T" = T steps, "H"/"W" = image size)
 FIELDS: dict[str, tuple[str, tuple]] = {
@@ -117,6 +118,7 @@ FIELDS: dict[str, tuple[str, tuple]] = {
     "success": ("bool", ("T1", NUM_INSTRUCTIONS)),
     "done": ("bool", ("T1",)),
     "diverged": ("bool", ("T1",)),
+    "objects": ("float32", ("T1", OBJECT_DIM)),  # block xyz x3, drawer opening (m): probe targets, not model inputs
     "specs": ("int32", (3,)),
     "instruction": ("int32", ()),
     "reset_keys": ("uint32", (2,)),
@@ -414,7 +416,11 @@ def _program(env, steps: int, image_size: int, camera: str):
             "success": tasks.success_all(core.object_state(s.pipeline_state)),  # [16]
             "done": s.done > 0.5,
             "diverged": s.info["diverged"],
+            "objects": _objects(core.object_state(s.pipeline_state)),  # [10]
         }
+
+    def _objects(o):
+        return jnp.concatenate([o.block_pos.reshape(-1), o.drawer.reshape(1)]).astype(jnp.float32)
 
     def episode(params, shard_key, index, source, waypoint_noise, action_noise):
         ep_key = jax.random.fold_in(shard_key, index)

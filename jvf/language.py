@@ -40,6 +40,7 @@ import functools
 import importlib.util
 import json
 import math
+import os
 import unicodedata
 import warnings
 from pathlib import Path
@@ -371,3 +372,79 @@ def default_encoder() -> TextEncoder:
 def embed(texts: Sequence[str]) -> np.ndarray:
     """texts -> [B, 384] f32 with the process-wide default encoder (DESIGN.md's ``embed(texts) -> c``)."""
     return default_encoder().embed(texts)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Precomputed table of every instruction text the envs can render
+# --------------------------------------------------------------------------------------------------------------------
+# Machines without the MiniLM package (e.g. a GPU box that cannot take its 88 MB) train from this table instead. It
+# is a pure function of envs.language and the MiniLM weights; ``TextTable.embed`` raises for a text it lacks.
+TEXT_TABLE_FORMAT = "jvf.text_table/1"
+
+
+def all_instruction_texts() -> list[str]:
+    """Every text envs.language can render for the scene: tasks x colours x phrasings of both language splits."""
+    from envs import language as env_lang
+    from envs.splits import COLOR_NAMES
+
+    texts = []
+    n = len(COLOR_NAMES)
+    for task in env_lang.TASKS:
+        for split in ("train", "heldout_paraphrase"):
+            for ph in range(len(env_lang.phrasings(task, split))):
+                for a in range(n):
+                    for b in range(n):
+                        texts.append(env_lang.render_text(task, a, b, phrasing=ph, split=split))
+    return sorted(set(texts))
+
+
+class TextTable:
+    """texts -> embeddings looked up in a saved table (``build_text_table``); same interface as TextEncoder.embed."""
+
+    def __init__(self, path: str | Path):
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                fmt = str(f["format"])
+                texts = [str(t) for t in f["texts"]]
+                vecs = np.asarray(f["embeddings"], np.float32)
+        except (OSError, KeyError, ValueError) as e:
+            raise LanguageModelError(f"text table {str(path)!r} is unreadable: {e}") from None
+        if fmt != TEXT_TABLE_FORMAT or vecs.shape != (len(texts), EMBED_DIM):
+            raise LanguageModelError(f"text table {str(path)!r}: format {fmt!r}, embeddings {vecs.shape}; "
+                                     f"expected {TEXT_TABLE_FORMAT!r} and ({len(texts)}, {EMBED_DIM})")
+        self._index = {t: i for i, t in enumerate(texts)}
+        self._vecs = vecs
+
+    def embed(self, texts: Sequence[str]) -> np.ndarray:
+        missing = [t for t in texts if t not in self._index]
+        if missing:
+            raise InstructionError(f"{len(missing)} texts are not in the text table (first: {missing[0]!r}); "
+                                   "embed them with TextEncoder instead")
+        if not texts:
+            return np.zeros((0, EMBED_DIM), np.float32)
+        return self._vecs[[self._index[t] for t in texts]].copy()
+
+
+def build_text_table(path: str | Path, encoder: TextEncoder | None = None) -> int:
+    """Embed ``all_instruction_texts()`` and write the table atomically (npz, float16). -> number of texts."""
+    texts = all_instruction_texts()
+    enc = encoder or default_encoder()
+    vecs = np.concatenate([enc.embed(texts[i:i + 256]) for i in range(0, len(texts), 256)])
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    # float16 keeps the table small enough to travel (5.7k x 384); lookups return float32 (|err| < 1e-3 per entry)
+    np.savez_compressed(tmp, format=np.asarray(TEXT_TABLE_FORMAT), texts=np.asarray(texts),
+                        embeddings=vecs.astype(np.float16))
+    os.replace(tmp, path)
+    return len(texts)
+
+
+if __name__ == "__main__":  # python -m jvf.language table OUT.npz
+    import sys
+
+    if len(sys.argv) != 3 or sys.argv[1] != "table":
+        print("usage: python -m jvf.language table OUT.npz", file=sys.stderr)
+        raise SystemExit(2)
+    n = build_text_table(sys.argv[2])
+    print(f"[jvf] wrote {n} instruction embeddings to {sys.argv[2]}")

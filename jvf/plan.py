@@ -1,9 +1,13 @@
 """``python -m jvf.plan --env drawer``: closed-loop language-conditioned planning with the shipped checkpoints.
 
-Status: the command-line boundary (argument validation, instruction checks, checkpoint discovery) is in place; the
-planners and MPC loop (issue "Planners and MPC") and the shipped checkpoints under ``checkpoints/<env>/`` are not
-yet. Until they land, the command validates its input and then stops with a clear message and exit code 2 — it
-never pretends to plan.
+Each episode: reset the MJX scene, then repeat { render the camera, encode it with the frozen encoder, propose K
+action chunks with the flow prior, imagine each with the world model, score the futures with the language-conditioned
+value, run the first ``--h`` actions of the best chunk } until the instruction is met or time runs out. Every episode
+is logged to MCAP (camera, state, action, plan info, success), which ``python -m jvf.replay`` reads.
+
+Without ``--instruction`` the episode's own sampled instruction is used, phrased with a held-out paraphrase. With
+``--instruction TEXT``, the value function is conditioned on TEXT, and success is judged against the scene instruction
+TEXT is closest to (MiniLM cosine over the episode's 16 scene instructions); both are printed.
 """
 
 from __future__ import annotations
@@ -11,9 +15,10 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from pathlib import Path
 
-PLANNERS = ("cem", "cem-image", "select", "guided")
+PLANNERS = ("select", "guided", "cem")
 EXIT_USAGE, EXIT_MISSING = 2, 2
 CHECKPOINT_ROOT = Path(__file__).resolve().parent.parent / "checkpoints"
 
@@ -29,16 +34,17 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--instruction", default=None, help="any text (default: the episode's own instruction)")
     ap.add_argument("--planner", default="select", help="|".join(PLANNERS))
     ap.add_argument("--episodes", type=int, default=1)
-    ap.add_argument("--split", default="train")
-    ap.add_argument("--K", type=int, default=64)
-    ap.add_argument("--H", type=int, default=10)
-    ap.add_argument("--h", type=int, default=3)
+    ap.add_argument("--split", default="train", help="scene split")
+    ap.add_argument("--language-split", default="heldout_paraphrase", help="train | heldout_paraphrase")
+    ap.add_argument("--K", type=int, default=None, help="candidates per plan (default 64 on GPU, 16 on CPU)")
+    ap.add_argument("--h", type=int, default=2, help="actions of each chunk executed before re-planning")
+    ap.add_argument("--guidance", type=float, default=0.002, help="guided planner's alpha (raw action units)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoints", default=None, help="folder holding <env>/ (default: the shipped checkpoints/)")
-    ap.add_argument("--log", default=None, help="MCAP log path (default: runs/plan-<env>-<seed>.mcap)")
-    ap.add_argument("--video", default=None, help="export the camera stream (.gif or .mp4)")
-    ap.add_argument("--device", default=None, help="cpu | gpu (default: JAX's default backend)")
-    ap.add_argument("--force", action="store_true", help="overwrite an existing log")
+    ap.add_argument("--log", default=None,
+                    help="MCAP log path for one episode, or a folder for several (default: runs/plan-<env>-<seed>/)")
+    ap.add_argument("--video", default=None, help="also export episode 0's camera stream (.gif or .mp4)")
+    ap.add_argument("--force", action="store_true", help="overwrite existing logs / video")
     return ap
 
 
@@ -50,14 +56,14 @@ def validate(args) -> None:
         raise PlanError(f"unknown env {args.env!r}; known envs: {', '.join(envs.ENV_NAMES)}")
     if args.planner not in PLANNERS:
         raise PlanError(f"unknown planner {args.planner!r}; known planners: {', '.join(PLANNERS)}")
-    known_splits = tuple(splits.SPLITS) + ("heldout_paraphrase",)
-    if args.split not in known_splits:
-        raise PlanError(f"unknown split {args.split!r}; known splits: {', '.join(known_splits)}")
-    for name, lo in (("episodes", 1), ("K", 1), ("H", 1), ("h", 1)):
-        if getattr(args, name) < lo:
-            raise PlanError(f"--{name} must be >= {lo}, got {getattr(args, name)}")
-    if args.h > args.H:
-        raise PlanError(f"--h ({args.h}) cannot exceed the chunk horizon --H ({args.H})")
+    if args.split not in splits.SPLITS:
+        raise PlanError(f"unknown split {args.split!r}; known splits: {', '.join(splits.SPLITS)}")
+    if args.language_split not in ("train", "heldout_paraphrase"):
+        raise PlanError(f"unknown --language-split {args.language_split!r}; use train or heldout_paraphrase")
+    for name, lo in (("episodes", 1), ("K", 1), ("h", 1)):
+        v = getattr(args, name)
+        if v is not None and v < lo:
+            raise PlanError(f"--{name} must be >= {lo}, got {v}")
     if args.instruction is not None:
         from jvf.language import InstructionError, validate_instruction
 
@@ -65,10 +71,11 @@ def validate(args) -> None:
             args.instruction = validate_instruction(args.instruction)
         except InstructionError as e:
             raise PlanError(f"bad --instruction: {e}") from None
-    if args.log is not None and os.path.exists(args.log) and not args.force:
-        raise PlanError(f"log {args.log} already exists; pass --force to overwrite it")
-    if args.device not in (None, "cpu", "gpu", "cuda"):
-        raise PlanError(f"unknown --device {args.device!r}; use cpu or gpu")
+    for what, path in (("log", args.log), ("video", args.video)):
+        if path is not None and os.path.isfile(path) and not args.force:
+            raise PlanError(f"{what} {path} already exists; pass --force to overwrite it")
+    if args.video is not None and not args.video.endswith((".gif", ".mp4")):
+        raise PlanError(f"--video must end in .gif or .mp4, got {args.video!r}")
 
 
 def find_checkpoints(args) -> Path:
@@ -76,10 +83,102 @@ def find_checkpoints(args) -> Path:
     d = root / args.env
     if not (d / "manifest.json").is_file():
         raise PlanError(
-            f"no checkpoints for env {args.env!r} in {d} (expected manifest.json with the world model, flow prior "
-            "and value function). jvf does not ship trained checkpoints yet: the planners, MPC loop and "
-            "`make train-all` are still being built (see the open issues).")
+            f"no checkpoints for env {args.env!r} in {d} (expected manifest.json and the encoder, world_model, "
+            f"prior and value checkpoints that `make train-all ENV={args.env}` writes)")
     return d
+
+
+def _log_paths(args, episodes: int) -> list[Path]:
+    from jvf import logs
+
+    if args.log is not None and episodes == 1 and args.log.endswith(".mcap"):
+        return [Path(args.log)]
+    root = Path(args.log) if args.log else Path("runs") / f"plan-{args.env}-seed{args.seed}"
+    paths = [logs.episode_path(root, source="plan", env=args.env, split=args.split, index=e) for e in range(episodes)]
+    existing = [p for p in paths if p.exists()]
+    if existing and not args.force:
+        raise PlanError(f"log {existing[0]} already exists; pass --force to overwrite it, or choose --log / --seed")
+    return paths
+
+
+def _match_spec(instruction: str, scene_texts: list[str], embed) -> int:
+    import numpy as np
+
+    v = embed([instruction] + scene_texts)
+    return int(np.argmax(v[1:] @ v[0]))
+
+
+def run_cli(args) -> int:
+    import jax
+    import numpy as np
+
+    import envs
+    from envs.tasks import ALL_SPECS
+    from jvf import checkpoint, language, mpc
+
+    ckpt = find_checkpoints(args)
+    K = args.K or (64 if jax.default_backend() == "gpu" else 16)
+    paths = _log_paths(args, args.episodes)
+    print(f"[jvf] loading checkpoints from {ckpt} (planner {args.planner}, K={K}, h={args.h}, "
+          f"device {jax.devices()[0]})", flush=True)
+    try:
+        kw = {"guidance": args.guidance} if args.planner == "guided" else {}
+        agent = mpc.load_agent(ckpt, args.planner, K=K, **kw)
+    except checkpoint.CheckpointError as e:
+        raise PlanError(f"checkpoint problem in {ckpt}: {e}") from None
+    if args.h > agent.H:
+        raise PlanError(f"--h ({args.h}) cannot exceed the checkpoints' chunk horizon H={agent.H}")
+    env = envs.make(args.env, args.split)
+    runner = mpc.Runner(env, agent, mpc.MPCConfig(execute=args.h, image_size=agent.encoder.cfg.image_size))
+    key = jax.random.key(args.seed)
+    texts = specs = None
+    if args.instruction is not None:
+        # Judge success against the scene instruction the text means (nearest of the 16, phrased with template 0).
+        st = jax.device_get(runner.reset(jax.random.split(key, 3)[0], args.episodes).info)
+        texts, specs = [], []
+        for e in range(args.episodes):
+            scene = [mpc.instruction_text(sp, st["scene"]["block_color"][e], st["scene"]["bowl_color"][e], 0, "train")
+                     for sp in ALL_SPECS]
+            j = _match_spec(args.instruction, scene, language.embed)
+            print(f"[jvf] episode {e}: instruction {args.instruction!r} is judged as scene instruction "
+                  f"{scene[j]!r}", flush=True)
+            texts.append(args.instruction)
+            specs.append(ALL_SPECS[j])
+    T = env.episode_steps
+    print(f"[jvf] compiling the MPC program (render + encode + plan + {args.h} env steps, vmapped over "
+          f"{args.episodes} episode(s)); on a CPU this takes a few minutes the first time, then it is cached", flush=True)
+    t_start = time.perf_counter()
+
+    def on_step(i, rec, dt):
+        t = i * args.h
+        msg = f"  t={t:3d}/{T}  {dt * 1e3:7.0f} ms  chosen value {float(np.max(rec['scores'][0])):+.3f}"
+        if i == 0:
+            msg += "  (includes compilation)"
+        print(msg, flush=True)
+
+    res = runner.run(key, args.episodes, language_split=args.language_split, texts=texts, specs=specs,
+                     on_step=on_step)
+    for e in range(args.episodes):
+        print(f"[jvf] episode {e}: {'SUCCESS' if res['success'][e] else 'failure'} after {int(res['steps'][e])} steps"
+              f"  instruction: {res['texts'][e]!r}", flush=True)
+    for p in paths:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    written = mpc.write_episode_logs(res, paths[0].parent, env_name=args.env, split=args.split, planner=args.planner,
+                                     execute=args.h, image_size=runner.cfg.image_size, force=args.force, paths=paths)
+    print(f"[jvf] wrote {len(written)} MCAP log(s): {written[0]}{' ...' if len(written) > 1 else ''}"
+          f"  (replay: python -m jvf.replay {written[0]})", flush=True)
+    if args.video:
+        import imageio.v2 as imageio
+
+        frames = [r["frames"][0] for r in res["records"] if not r["done_before"][0]]
+        tmp = args.video + ".tmp" + os.path.splitext(args.video)[1]
+        imageio.mimsave(tmp, frames, duration=0.1 * args.h) if args.video.endswith(".gif") else \
+            imageio.mimsave(tmp, frames, fps=max(1, int(round(10 / args.h))))
+        os.replace(tmp, args.video)
+        print(f"[jvf] wrote {args.video} ({len(frames)} frames)", flush=True)
+    k = int(np.sum(res["success"]))
+    print(f"[jvf] success {k}/{args.episodes}; {time.perf_counter() - t_start:.1f} s", flush=True)
+    return 0
 
 
 def main(argv=None) -> int:
@@ -87,11 +186,10 @@ def main(argv=None) -> int:
     try:
         validate(args)
         find_checkpoints(args)
+        return run_cli(args)
     except PlanError as e:
         print(f"jvf.plan: error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    print("jvf.plan: error: the planners are not implemented yet", file=sys.stderr)
-    return EXIT_MISSING
 
 
 if __name__ == "__main__":

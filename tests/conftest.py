@@ -42,3 +42,19 @@ def reset_step(env_factory):
     s1 = env.step(s0, jnp.zeros(7, jnp.float32))
     jax.block_until_ready(s1.obs)
     return env, s0, s1
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """A tiny-config training run of every pipeline stage on a synthetic 16 px drawer dataset (8 episodes).
+    -> (dataset dir, checkpoint dir <root>/drawer, PipelineConfig, manifest)."""
+    from synth_data import synthetic
+
+    from jvf import pipeline
+
+    root = tmp_path_factory.mktemp("pipeline")
+    ds = synthetic(root / "data", T=10, E=4, shards=2, hw=16, env="drawer")
+    out = root / "ckpt" / "drawer"
+    cfg = pipeline.get_config("tiny")
+    manifest = pipeline.run("drawer", ds, out, cfg, progress=False, command="test")
+    return ds, out, cfg, manifest

@@ -21,7 +21,8 @@ def run(*argv):
     (["--instruction", "   "], "bad --instruction"),
     (["--instruction", ""], "bad --instruction"),
     (["--K", "0"], "--K must be >= 1"),
-    (["--H", "5", "--h", "6"], "cannot exceed"),
+    (["--h", "0"], "--h must be >= 1"),
+    (["--video", "x.avi"], "--video must end in"),
 ])
 def test_bad_input_is_rejected(argv, needle, capsys):
     assert plan.main(argv) == 2
@@ -46,3 +47,41 @@ def test_existing_log_is_not_overwritten(tmp_path, capsys):
 def test_subprocess_exit_code_and_message():
     r = run("--env", "nope")
     assert r.returncode == 2 and "unknown env 'nope'" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_cli_end_to_end_with_tiny_checkpoints(tiny_run, tmp_path, capsys):
+    """Plan one episode on CPU with the tiny checkpoints; the MCAP log replays and matches the printed result."""
+    from jvf import logs
+
+    _, ckpt, _, _ = tiny_run
+    log = tmp_path / "ep.mcap"
+    argv = ["--env", "drawer", "--checkpoints", str(ckpt.parent), "--K", "4", "--h", "4", "--log", str(log),
+            "--video", str(tmp_path / "ep.gif")]
+    assert plan.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "compiling the MPC program" in out and "wrote 1 MCAP log" in out
+    ep = logs.read_log(log)
+    assert ep.error is None and logs.validate_schemas(ep) == []
+    assert ep.info["source"] == "plan" and ep.info["planner"] == "select"
+    assert ep.num_steps >= 2 and len(ep.topic("/plan")) >= 1
+    plan_msg = ep.topic("/plan")[0].data
+    assert len(plan_msg["candidate_values"]) == 4 and len(plan_msg["predicted_values"]) == 4
+    assert ep.success in (True, False)
+    assert ("SUCCESS" in out) == bool(ep.success)
+    assert (tmp_path / "ep.gif").stat().st_size > 0
+    # The log is never overwritten without --force.
+    assert plan.main(argv) == 2
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tiny_run, tmp_path, capsys):
+    import shutil
+
+    _, ckpt, _, _ = tiny_run
+    root = tmp_path / "ck"
+    shutil.copytree(ckpt, root / "drawer")
+    step = (root / "drawer" / "value" / "latest").read_text().strip()
+    (root / "drawer" / "value" / step / "params.safetensors").write_bytes(b"truncated")
+    assert plan.main(["--env", "drawer", "--checkpoints", str(root), "--K", "4"]) == 2
+    err = capsys.readouterr().err
+    assert "checkpoint problem" in err and "params.safetensors" in err and "Traceback" not in err

@@ -1,0 +1,90 @@
+"""Closed-loop success of the planners with trained checkpoints, with 95% Wilson intervals.
+
+    python -m experiments.closed_loop --ckpt checkpoints/drawer --env drawer --planners select,guided \
+        --episodes 100 --language-split heldout_paraphrase --out experiments/results/closed_loop_drawer.json
+
+Episodes run batched (``--batch`` at a time) in one compiled MPC program per planner. Instructions are rendered in
+the chosen language split (held-out paraphrases by default), on scene split ``--split``.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import jax
+import numpy as np
+
+import envs
+from experiments.common import provenance, write_json
+from jvf import evaluate, mpc
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.closed_loop", description=__doc__.split("\n")[0])
+    ap.add_argument("--ckpt", required=True)
+    ap.add_argument("--env", default="drawer")
+    ap.add_argument("--split", default="train")
+    ap.add_argument("--language-split", default="heldout_paraphrase")
+    ap.add_argument("--planners", default="select,guided")
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--batch", type=int, default=100)
+    ap.add_argument("--K", type=int, default=64)
+    ap.add_argument("--execute", type=int, default=2)
+    ap.add_argument("--guidance", type=float, default=0.002, help="alpha of guided sampling (raw action units)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--text-table", default=None)
+    ap.add_argument("--log-dir", default=None, help="also write one MCAP log per episode here")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    if args.env not in envs.ENV_NAMES:
+        print(f"error: unknown env {args.env!r}; known: {', '.join(envs.ENV_NAMES)}", file=sys.stderr)
+        return 2
+    embed = None
+    if args.text_table:
+        from jvf.language import TextTable
+
+        embed = TextTable(args.text_table).embed
+    env = envs.make(args.env, args.split)
+    results = {}
+    for planner in [p for p in args.planners.split(",") if p]:
+        kw = {"guidance": args.guidance} if planner == "guided" else {}
+        try:
+            agent = mpc.load_agent(args.ckpt, planner, K=args.K, **kw)
+        except (mpc.AgentError, ValueError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        runner = mpc.Runner(env, agent, mpc.MPCConfig(execute=args.execute,
+                                                     image_size=agent.encoder.cfg.image_size))
+        succ, steps, iters = [], [], []
+        t0 = time.perf_counter()
+        done = 0
+        while done < args.episodes:
+            n = min(args.batch, args.episodes - done)
+            print(f"[jvf] {planner}: episodes {done}..{done + n - 1} (first batch compiles the MPC program)",
+                  flush=True)
+            res = runner.run(jax.random.fold_in(jax.random.key(args.seed), done), n,
+                             language_split=args.language_split, text_embed=embed)
+            succ.extend(res["success"].tolist())
+            steps.extend(res["steps"].tolist())
+            iters.extend(res["iteration_seconds"][1:] if done == 0 else res["iteration_seconds"])
+            if args.log_dir:
+                mpc.write_episode_logs(res, f"{args.log_dir}/{planner}", env_name=args.env, split=args.split,
+                                       planner=planner, execute=args.execute, image_size=runner.cfg.image_size,
+                                       force=True, start_index=done)
+            done += n
+        k = int(np.sum(succ))
+        lo, hi = evaluate.wilson(k, len(succ))
+        results[planner] = {"success_rate": k / len(succ), "successes": k, "episodes": len(succ), "wilson95": [lo, hi],
+                            "mean_steps": float(np.mean(steps)), "wall_seconds": time.perf_counter() - t0,
+                            "iteration_ms_mean": 1e3 * float(np.mean(iters)) if iters else None,
+                            "batch": args.batch, "K": args.K, "execute": args.execute,
+                            "planner_config": repr(agent.planner_cfg)}
+        print(f"[jvf] {planner}: {k}/{len(succ)} = {k / len(succ):.3f} (95% CI {lo:.3f}-{hi:.3f})", flush=True)
+    write_json(args.out, {"provenance": provenance(), "env": args.env, "split": args.split,
+                          "language_split": args.language_split, "ckpt": args.ckpt, "results": results})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

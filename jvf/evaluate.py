@@ -1,0 +1,324 @@
+"""Offline metrics of a trained checkpoint directory on the dataset's HELD-OUT episodes (never trained on).
+
+    python -m jvf.evaluate --ckpt checkpoints/drawer --data data/drawer --out experiments/results/offline_drawer.json
+
+World model (RQ3):   latent L1 of the rollout at horizons 1, 5, 10 against the copy-last-latent baseline.
+Encoder:             linear-probe R^2 (ridge on the flattened frozen tokens) of end-effector position, gripper,
+                     block positions and drawer opening, against a random-init encoder of the same architecture.
+Value:               success AUC over every (state, scene instruction) pair, on real latents and on latents imagined
+                     by the world model; own-instruction-ranks-first rate in success states; Spearman rho of
+                     V(z_t, c) with t along successful episodes.
+Prior:               min-over-K L2 between K sampled chunks and the true chunk, against K Gaussian CEM-initial
+                     samples and K samples of a Gaussian fitted to the data; share of sampled actions within bounds;
+                     the same statistic at 1, 2, 5, 10 and 20 flow steps.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jvf import encoder as enc
+from jvf import flow as flow_mod
+from jvf import pipeline
+from jvf import value as value_mod
+from jvf import world_model as wm
+
+ACTION_HIGH = np.array([0.05, 0.05, 0.05, 0.2, 0.2, 0.2, 1.0], np.float32)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Plain statistics (numpy)
+# --------------------------------------------------------------------------------------------------------------------
+def auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """ROC AUC by the rank-sum formula, ties averaged. NaN when only one class is present."""
+    scores = np.asarray(scores, np.float64).ravel()
+    labels = np.asarray(labels).astype(bool).ravel()
+    n_pos, n_neg = int(labels.sum()), int((~labels).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    order = np.argsort(scores, kind="mergesort")
+    ranks = np.empty(len(scores), np.float64)
+    s_sorted = scores[order]
+    i = 0
+    while i < len(s_sorted):  # average ranks over ties
+        j = i
+        while j + 1 < len(s_sorted) and s_sorted[j + 1] == s_sorted[i]:
+            j += 1
+        ranks[order[i:j + 1]] = 0.5 * (i + j) + 1.0
+        i = j + 1
+    return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman rank correlation (Pearson on average ranks). NaN for constant input."""
+    def rank(v):
+        v = np.asarray(v, np.float64)
+        order = np.argsort(v, kind="mergesort")
+        r = np.empty(len(v))
+        r[order] = np.arange(len(v), dtype=np.float64)
+        for val in np.unique(v):  # average ties
+            m = v == val
+            r[m] = r[m].mean()
+        return r
+
+    rx, ry = rank(x), rank(y)
+    if rx.std() == 0 or ry.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate k / n."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (float(c - h), float(c + h))
+
+
+def ridge_r2(x_tr, y_tr, x_te, y_te, lam: float = 1e-2) -> np.ndarray:
+    """Ridge regression fitted on train, R^2 per target dim on test. x [M, F], y [M, k] -> [k]."""
+    x_tr, x_te = jnp.asarray(x_tr, jnp.float32), jnp.asarray(x_te, jnp.float32)
+    mu, sd = x_tr.mean(0), x_tr.std(0) + 1e-6
+    x_tr, x_te = (x_tr - mu) / sd, (x_te - mu) / sd
+    y_mu = y_tr.mean(0)
+    F = x_tr.shape[1]
+    if F <= x_tr.shape[0]:
+        w = jnp.linalg.solve(x_tr.T @ x_tr + lam * x_tr.shape[0] * jnp.eye(F), x_tr.T @ jnp.asarray(y_tr - y_mu))
+    else:  # dual form
+        a = jnp.linalg.solve(x_tr @ x_tr.T + lam * x_tr.shape[0] * jnp.eye(x_tr.shape[0]), jnp.asarray(y_tr - y_mu))
+        w = x_tr.T @ a
+    pred = np.asarray(x_te @ w) + y_mu
+    sse = ((pred - y_te) ** 2).sum(0)
+    sst = ((y_te - y_te.mean(0)) ** 2).sum(0)
+    return 1.0 - sse / np.maximum(sst, 1e-12)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Metrics
+# --------------------------------------------------------------------------------------------------------------------
+def _encode_all(enc_params, ecfg, frames: np.ndarray, chunk: int = 512) -> np.ndarray:
+    f = jax.jit(lambda p, x: pipeline.encode_frames(p, ecfg, x))
+    return np.concatenate([np.asarray(f(enc_params, jnp.asarray(frames[i:i + chunk])))
+                           for i in range(0, len(frames), chunk)])
+
+
+def world_model_metrics(wm_params, wcfg, enc_params, ecfg, held: dict, *, horizons=(1, 5, 10), windows: int = 256,
+                        seed: int = 0) -> dict:
+    Hmax = min(max(horizons), int(np.asarray(held["valid"]).max()), wcfg.max_steps)
+    horizons = [h for h in horizons if h <= Hmax]
+    ep, t = pipeline.sample_starts(jax.random.key(seed), held["valid"], Hmax, windows)
+    w = pipeline.gather_window(held, ep, t, Hmax)
+    z = _encode_all(enc_params, ecfg, np.asarray(w["frames"]).reshape((-1,) + w["frames"].shape[2:]))
+    z = jnp.asarray(z.reshape((windows, Hmax + 1) + z.shape[1:]))  # [B, Hmax+1, N, D]
+    roll = jax.jit(jax.vmap(lambda zz, ss, aa: wm.rollout(wm_params, wcfg, zz, ss, aa)))
+    z_hat = roll(z[:, 0], w["s"][:, 0], w["a"])  # [B, Hmax, N, D]
+    out = {}
+    for h in horizons:
+        model = float(jnp.abs(z_hat[:, h - 1] - z[:, h]).mean())
+        copy = float(jnp.abs(z[:, 0] - z[:, h]).mean())
+        out[f"h{h}"] = {"model_l1": model, "copy_last_l1": copy, "ratio": model / max(copy, 1e-12)}
+    out["windows"] = windows
+    return out
+
+
+def probe_metrics(enc_params, ecfg, train: dict, held: dict, *, n_train: int = 8192, n_test: int = 2048,
+                  seed: int = 0) -> dict:
+    def frames_targets(d, n, key):
+        ep, t = pipeline.sample_starts(key, d["valid"] + 1, 1, n)
+        fr = np.asarray(d["images"][ep, t])
+        s = np.asarray(d["states"][ep, t])
+        o = np.asarray(d["objects"][ep, t])
+        return fr, {"ee_xyz": s[:, :3], "gripper": s[:, 6:7], "blocks_xyz": o[:, :9], "drawer": o[:, 9:10]}
+
+    k1, k2, k3 = jax.random.split(jax.random.key(seed), 3)
+    fr_tr, y_tr = frames_targets(train, n_train, k1)
+    fr_te, y_te = frames_targets(held, n_test, k2)
+    rand_params = enc.init(k3, ecfg)
+    out = {}
+    for name, p in (("trained", enc_params), ("random", rand_params)):
+        x_tr = _encode_all(p, ecfg, fr_tr).reshape(n_train, -1)
+        x_te = _encode_all(p, ecfg, fr_te).reshape(n_test, -1)
+        res = {}
+        for k in y_tr:
+            if float(y_te[k].std()) < 1e-6:  # e.g. the drawer never moves in this dataset
+                res[k] = None
+                continue
+            r2 = ridge_r2(x_tr, y_tr[k], x_te, y_te[k])
+            keep = y_te[k].std(0) > 1e-6
+            res[k] = float(np.mean(r2[keep]))
+        out[name] = res
+    out["n_train"], out["n_test"] = n_train, n_test
+    return out
+
+
+def value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held: dict, *, H: int, seed: int = 0,
+                  max_states: int = 4096) -> dict:
+    valid = np.asarray(held["valid"])
+    E, T1 = held["states"].shape[:2]
+    ee, tt = np.nonzero(np.arange(T1)[None] <= valid[:, None])  # every valid state
+    rng = np.random.default_rng(seed)
+    if len(ee) > max_states:
+        pick = rng.choice(len(ee), max_states, replace=False)
+        ee, tt = ee[pick], tt[pick]
+    frames = np.asarray(held["images"])[ee, tt]
+    z = jnp.asarray(_encode_all(enc_params, ecfg, frames))  # [M, N, D]
+    texts = jnp.asarray(held["text"])  # [E, 16, 384]
+    score_all = jax.jit(jax.vmap(lambda zz, cc: jax.vmap(lambda c1: value_mod.score(v_params, vcfg, zz, c1))(cc)))
+
+    def scores_for(zs, eps):  # zs [M, N, D], eps [M] -> V under each of the episode's 16 texts [M, 16]
+        return np.concatenate([np.asarray(score_all(zs[i:i + 256], texts[eps[i:i + 256]]))
+                               for i in range(0, len(zs), 256)])
+
+    labels = np.asarray(held["success"])[ee, tt]  # [M, 16]
+    s_real = scores_for(z, ee)
+    out = {"auc_real": auc(s_real, labels), "states": int(len(ee)), "positives": int(labels.sum())}
+    own = np.asarray(held["instruction"])[ee]
+    own_label = labels[np.arange(len(ee)), own]
+    out["auc_real_own_instruction"] = auc(s_real[np.arange(len(ee)), own], own_label)
+    succ = own_label
+    if succ.any():
+        top = s_real[succ].argmax(1)
+        out["own_ranks_first"] = float((top == own[succ]).mean())
+        out["top_is_a_success"] = float(labels[succ][np.arange(int(succ.sum())), top].mean())
+        out["success_states"] = int(succ.sum())
+    # Imagined latents: roll out from t - k with the data's actions, k uniform in 1..H (where t - k >= 0).
+    k = np.minimum(rng.integers(1, H + 1, size=len(ee)), tt)
+    im = k >= 1
+    if im.any() and wm_params is not None:
+        e_i, t_i, k_i = ee[im], tt[im], k[im]
+        start = t_i - k_i
+        acts = np.asarray(held["actions"])
+        T = acts.shape[1]
+        idx = np.clip(start[:, None] + np.arange(H)[None], 0, T - 1)
+        u = acts[e_i[:, None], idx]  # [M', H, 7] (steps past k are never looked at)
+        z0 = jnp.asarray(_encode_all(enc_params, ecfg, np.asarray(held["images"])[e_i, start]))
+        s0 = jnp.asarray(np.asarray(held["states"])[e_i, start])
+        roll = jax.jit(jax.vmap(lambda zz, ss, uu: wm.rollout(wm_params, wcfg, zz, ss, uu)))
+        zh = []
+        for i in range(0, len(e_i), 256):
+            r = roll(z0[i:i + 256], s0[i:i + 256], jnp.asarray(u[i:i + 256]))
+            zh.append(np.asarray(jnp.take_along_axis(r, jnp.asarray(k_i[i:i + 256] - 1)[:, None, None, None], 1)[:, 0]))
+        zh = jnp.asarray(np.concatenate(zh))
+        s_im = scores_for(zh, e_i)
+        out["auc_imagined"] = auc(s_im, labels[im])
+        out["imagined_states"] = int(im.sum())
+    # Progress along successful episodes, own instruction, t = 0 .. first_success.
+    fs = np.asarray(held["first_success"])
+    rhos = []
+    one = jax.jit(lambda zz, c1: jax.vmap(lambda z1: value_mod.score(v_params, vcfg, z1, c1))(zz))
+    for e in np.nonzero(fs >= 2)[0][:64]:
+        zs = jnp.asarray(_encode_all(enc_params, ecfg, np.asarray(held["images"][e, :fs[e] + 1])))
+        v = np.asarray(one(zs, texts[e, int(held["instruction"][e])]))
+        rhos.append(spearman(v, np.arange(len(v))))
+    rhos = [r for r in rhos if np.isfinite(r)]
+    out["progress_spearman_mean"] = float(np.mean(rhos)) if rhos else None
+    out["progress_episodes"] = len(rhos)
+    return out
+
+
+def prior_metrics(f_params, fcfg, enc_params, ecfg, held: dict, *, K: int = 64, chunks: int = 256,
+                  steps=(1, 2, 5, 10, 20), cem_init_std: float = 0.05, seed: int = 0) -> dict:
+    H = fcfg.H
+    key = jax.random.key(seed)
+    ep, t = pipeline.sample_starts(key, held["valid"], H, chunks)
+    tt = t[:, None] + jnp.arange(H)[None]
+    u_true = np.asarray(held["actions"][ep[:, None], tt])  # [C, H, 7]
+    z = jnp.asarray(_encode_all(enc_params, ecfg, np.asarray(held["images"][ep, t])))
+    s = held["states"][ep, t]
+
+    def min_l2(samples):  # [C, K, H, 7] -> mean over chunks of min_k ||u_k - u||
+        d = np.sqrt(((samples - u_true[:, None]) ** 2).sum((-1, -2)))
+        return float(d.min(1).mean())
+
+    out = {"K": K, "chunks": chunks, "flow_steps": {}}
+    for n in steps:
+        samp = jax.jit(jax.vmap(lambda k, zz, ss: jax.vmap(
+            lambda kk: flow_mod.sample(f_params, fcfg, kk, zz, ss, n))(jax.random.split(k, K))))
+        u = np.asarray(samp(jax.random.split(jax.random.fold_in(key, n), chunks), z, s))
+        out["flow_steps"][str(n)] = {"min_l2": min_l2(u), "in_bounds": float((np.abs(u) <= ACTION_HIGH + 1e-6).mean())}
+    rng = np.random.default_rng(seed)
+    g = np.clip(rng.normal(0.0, cem_init_std, (chunks, K, H, 7)), -ACTION_HIGH, ACTION_HIGH)
+    g[..., 3:6] = 0.0  # CEM's fix_rotation default
+    out["cem_initial_gaussian"] = {"min_l2": min_l2(g), "std": cem_init_std}
+    valid = np.asarray(held["valid"])
+    acts = np.concatenate([np.asarray(held["actions"][e, :valid[e]]) for e in range(len(valid))])
+    mu, sd = acts.mean(0), acts.std(0)
+    g2 = rng.normal(mu, sd, (chunks, K, H, 7))
+    out["fitted_gaussian"] = {"min_l2": min_l2(g2), "in_bounds": float((np.abs(g2) <= ACTION_HIGH).mean())}
+    return out
+
+
+def evaluate(ckpt: str, data_dir: str, *, text_table: str | None = None, what=("wm", "probe", "value", "prior"),
+             seed: int = 0) -> dict:
+    from jvf import data as data_mod
+
+    ds = data_mod.Dataset(data_dir)
+    man = pipeline._read_manifest(pipeline.Path(ckpt))
+    frac = float(man.get("configs", {}).get("fields", {}).get("heldout_fraction", 0.1))
+    train_eps, held_eps = pipeline.split_episodes(len(ds), frac)
+    if len(held_eps) == 0:
+        raise pipeline.PipelineError("the dataset has no held-out episodes")
+    if text_table:
+        from jvf.language import TextTable
+
+        embed = TextTable(text_table).embed
+    else:
+        from jvf.language import default_encoder
+
+        embed = default_encoder().embed
+    held = pipeline.load_device_data(ds, held_eps, embed)
+    enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
+    out: dict = {"ckpt": ckpt, "data": data_dir, "heldout_episodes": int(len(held_eps))}
+    wm_params = wcfg = None
+    if pipeline.stage_done(pipeline.Path(ckpt), "world_model"):
+        wm_params, wcfg = pipeline.load_stage(ckpt, "world_model")
+    if "wm" in what and wm_params is not None:
+        print("[jvf] evaluate: world model", flush=True)
+        out["world_model"] = world_model_metrics(wm_params, wcfg, enc_params, ecfg, held, seed=seed)
+    if "probe" in what:
+        print("[jvf] evaluate: linear probes", flush=True)
+        n_tr = min(8192, int(np.asarray(ds.valid_steps[train_eps]).sum()))
+        tr = pipeline.load_device_data(ds, train_eps[: max(1, min(len(train_eps), 400))], embed)
+        out["probe"] = probe_metrics(enc_params, ecfg, tr, held, n_train=max(64, n_tr), n_test=2048, seed=seed)
+    if "value" in what and pipeline.stage_done(pipeline.Path(ckpt), "value"):
+        print("[jvf] evaluate: value", flush=True)
+        v_params, vcfg = pipeline.load_stage(ckpt, "value")
+        out["value"] = value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held, H=vcfg.horizon,
+                                     seed=seed)
+    if "prior" in what and pipeline.stage_done(pipeline.Path(ckpt), "prior"):
+        print("[jvf] evaluate: prior", flush=True)
+        f_params, fcfg = pipeline.load_stage(ckpt, "prior")
+        out["prior"] = prior_metrics(f_params, fcfg, enc_params, ecfg, held, seed=seed)
+    return out
+
+
+def main(argv=None) -> int:
+    from experiments.common import provenance, write_json
+
+    ap = argparse.ArgumentParser(prog="python -m jvf.evaluate", description=__doc__.split("\n")[0])
+    ap.add_argument("--ckpt", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--text-table", default=None)
+    ap.add_argument("--what", default="wm,probe,value,prior")
+    args = ap.parse_args(argv)
+    try:
+        res = evaluate(args.ckpt, args.data, text_table=args.text_table, what=tuple(args.what.split(",")))
+    except (pipeline.PipelineError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    write_json(args.out, {"provenance": provenance(), **res})
+    print(json.dumps(res, indent=1, default=float)[:4000])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,258 @@
+"""Closed-loop model-predictive control: observe, encode, plan a chunk, run its first actions, re-plan.
+
+One jitted program ``Runner.step`` does a whole MPC iteration for E episodes at once (vmapped): render the camera
+frame of every env, encode it with the frozen encoder, plan a chunk per episode (the planner vmaps over its K
+candidates inside), and run the chunk's first ``execute`` actions in the simulator. Episodes that are done (success,
+time-out or divergence) are frozen: their state no longer changes. The host loop only decides when to stop and
+collects what ``record`` returns, so the number of compiled programs is fixed (reset, step) whatever the episode
+count or length.
+
+The agent sees only pixels, the proprioceptive state s_t and the instruction's MiniLM embedding c; success is judged
+by the env's predicate for the episode's sampled instruction.
+
+    agent = load_agent("checkpoints/drawer", planner="select", K=64)
+    runner = Runner(envs.make("drawer"), agent, MPCConfig())
+    result = runner.run(jax.random.key(0), episodes=8, language_split="heldout_paraphrase")
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jvf import encoder as enc
+from jvf import planners
+
+Array = jax.Array
+PLANNERS = ("select", "guided", "cem")
+
+
+class AgentError(ValueError):
+    """The agent cannot be built as asked (unknown planner, missing checkpoints)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCConfig:
+    execute: int = 1  # actions of each planned chunk run before re-planning (V-JEPA 2-AC runs 1)
+    image_size: int = 64
+    camera: str = "front"
+
+    def __post_init__(self):
+        if self.execute < 1:
+            raise ValueError(f"execute must be >= 1, got {self.execute}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Agent:
+    """Frozen encoder + planner models + planner config: everything a closed loop needs besides the env."""
+
+    encoder: enc.FrozenEncoder
+    models: planners.Models
+    planner_cfg: Any
+    name: str
+
+    @property
+    def H(self) -> int:
+        return self.planner_cfg.H
+
+
+def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, guidance: float = 1.0,
+                   objective: str = "terminal"):
+    """The default config of each planner at horizon H (CEM: V-JEPA 2-AC's scheme with the value objective)."""
+    if planner == "select":
+        return planners.SelectConfig(K=K, H=H, objective=objective)
+    if planner == "guided":
+        return planners.GuidedConfig(K=K, H=H, alpha_schedule=float(guidance), objective=objective)
+    if planner == "cem":
+        return planners.CEMConfig(K=K, H=H, iterations=iterations, elites=max(1, K // 8), objective=objective)
+    raise AgentError(f"unknown planner {planner!r}; choose one of {', '.join(PLANNERS)}")
+
+
+def load_agent(ckpt_dir: str | Path, planner: str = "select", *, K: int = 64, flow_steps: int = 10,
+               objective: str = "terminal", **kw) -> Agent:
+    """Build an Agent from a ``jvf.pipeline`` checkpoint directory (encoder, world_model, prior, value)."""
+    from jvf import pipeline
+
+    if planner not in PLANNERS:
+        raise AgentError(f"unknown planner {planner!r}; choose one of {', '.join(PLANNERS)}")
+    enc_params, ecfg = pipeline.load_stage(ckpt_dir, "encoder")
+    wm_params, wcfg = pipeline.load_stage(ckpt_dir, "world_model")
+    v_params, vcfg = pipeline.load_stage(ckpt_dir, "value")
+    f_params, fcfg = pipeline.load_stage(ckpt_dir, "prior")
+    models = planners.from_jvf(wm_params, wcfg, v_params, vcfg, f_params, fcfg, flow_steps=flow_steps)
+    cfg = planner_config(planner, fcfg.H, K=K, objective=objective, **kw)
+    return Agent(enc.frozen(enc_params, ecfg), models, cfg, planner)
+
+
+def instruction_text(spec, block_colors, bowl_colors, phrasing: int, split: str) -> str:
+    """The text of scene instruction ``spec`` [3] with this episode's colours, in language split ``split``."""
+    from envs import language
+    from envs.tasks import TASK_NAMES
+
+    task = TASK_NAMES[int(spec[0])]
+    a_col = int(block_colors[int(spec[1])])
+    b_col = int(bowl_colors[int(spec[2])] if task == "place" else block_colors[int(spec[2])])
+    return language.render_text(task, a_col, b_col, phrasing=phrasing, split=split)
+
+
+class Runner:
+    """Batched closed loop of one env family with one agent. Compiles ``reset`` and ``step`` once each."""
+
+    def __init__(self, env, agent: Agent, cfg: MPCConfig = MPCConfig()):
+        from envs.render import RenderConfig, Renderer
+
+        self.env, self.agent, self.cfg = env, agent, cfg
+        self.renderer = Renderer(env, RenderConfig(cfg.image_size, cfg.image_size, cfg.camera))
+        if agent.encoder.cfg.image_size != cfg.image_size:
+            raise AgentError(f"the encoder takes {agent.encoder.cfg.image_size}px frames, the runner renders "
+                             f"{cfg.image_size}px")
+        self.plan_fn = planners.make_planner(agent.planner_cfg)
+        self._reset = jax.jit(jax.vmap(env.reset))
+        self._step = jax.jit(self._step_impl)
+
+    def _step_impl(self, encoder, models, states, pstates, c, key):
+        """One MPC iteration for E episodes. c [E, 384]; -> (states, pstates, record)."""
+        E = c.shape[0]
+        frames = jax.vmap(self.renderer.render)(states)  # [E, h, w, 3] u8
+        z = encoder.encode_batch(frames)  # [E, N, D]
+        s = states.obs  # [E, 7]
+        keys = jax.random.split(key, E)
+        chunk, pstates, info = jax.vmap(
+            lambda ps, zz, ss, cc, kk: self.plan_fn(models, ps, {"z": zz, "s": ss}, cc, kk))(pstates, z, s, c, keys)
+        chunk = jnp.where(jnp.isfinite(chunk), chunk, 0.0)  # [E, H, 7]; the planners already fall back to hold
+        done0 = states.done > 0.5  # [E]
+
+        def run_action(st, a):  # a [E, 7]
+            new = jax.vmap(self.env.step)(st, a)
+            frozen = st.done > 0.5
+            out = (st.obs, frozen)  # the state each action starts from, and whether the episode had ended
+            st = jax.tree_util.tree_map(
+                lambda n, o: jnp.where(frozen.reshape((-1,) + (1,) * (n.ndim - 1)), o, n), new, st)
+            return st, out
+
+        states, (s_exec, frozen_exec) = jax.lax.scan(run_action, states,
+                                                     jnp.swapaxes(chunk[:, :self.cfg.execute], 0, 1))
+        record = {"frames": frames, "s": s, "s_exec": jnp.swapaxes(s_exec, 0, 1),  # [E, execute, 7]
+                  "ended_exec": jnp.swapaxes(frozen_exec, 0, 1),  # [E, execute]
+                  "chunk": chunk, "done_before": done0, "scores": info["scores"],
+                  "chosen": info["chosen"], "predicted_values": info["predicted_values"],
+                  "fallback": info["fallback"], "success": states.info["success"], "done": states.done > 0.5,
+                  "diverged": states.info["diverged"], "success_all": jax.vmap(self.env.success_all)(states)}
+        return states, pstates, record
+
+    def reset(self, key: Array, episodes: int):
+        return self._reset(self.episode_keys(key, episodes))
+
+    @staticmethod
+    def episode_keys(key: Array, episodes: int) -> Array:
+        """The reset key of each episode: jax.random.split(key, E) (typed keys)."""
+        return jax.random.split(key, episodes)
+
+    def run(self, key: Array, episodes: int, *, language_split: str = "heldout_paraphrase", texts=None,
+            text_embed=None, max_replans: int | None = None, on_step=None, specs=None) -> dict:
+        """Run ``episodes`` episodes to the end. -> dict with per-episode success and per-iteration records.
+
+        texts: optional list of instruction texts (one per episode) replacing the rendered ones (the env's sampled
+        spec still decides success, unless ``specs`` [E, 3] replaces it). text_embed: texts -> [E, 384] (default:
+        MiniLM). on_step(i, record_np, dt_s) is called after each MPC iteration with the host copy of its record.
+        """
+        from jvf import language
+
+        k_reset, k_text, k_plan = jax.random.split(key, 3)
+        states = self.reset(k_reset, episodes)
+        if specs is not None:
+            specs = np.asarray(specs, np.int32).reshape(episodes, 3)
+            states = states.replace(info=dict(states.info, spec=jnp.asarray(specs)))
+        info = jax.device_get(states.info)
+        specs = np.asarray(info["spec"])
+        bcol, wcol = np.asarray(info["scene"]["block_color"]), np.asarray(info["scene"]["bowl_color"])
+        if texts is None:
+            from envs import language as env_lang
+            from envs.tasks import TASK_NAMES
+
+            rng = np.random.default_rng(np.asarray(jax.random.key_data(k_text)).astype(np.uint32).tolist())
+            texts = [instruction_text(specs[e], bcol[e], wcol[e],
+                                      env_lang.sample_phrasing(rng, TASK_NAMES[int(specs[e][0])], language_split),
+                                      language_split) for e in range(episodes)]
+        texts = [language.validate_instruction(t) for t in texts]
+        if len(texts) != episodes:
+            raise AgentError(f"{len(texts)} instruction texts for {episodes} episodes")
+        c = jnp.asarray((text_embed or language.embed)(texts), jnp.float32)  # [E, 384]
+        pstates = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (episodes,) + x.shape),
+                                         planners.init_state(self.agent.planner_cfg))
+        T = int(self.env.episode_steps)
+        n_iter = -(-T // self.cfg.execute) if max_replans is None else int(max_replans)
+        records, latencies = [], []
+        for i in range(n_iter):
+            t0 = time.perf_counter()
+            states, pstates, rec = self._step(self.agent.encoder, self.agent.models, states, pstates, c,
+                                              jax.random.fold_in(k_plan, i))
+            rec = jax.device_get(rec)
+            dt = time.perf_counter() - t0
+            latencies.append(dt)
+            records.append(rec)
+            if on_step is not None:
+                on_step(i, rec, dt)
+            if bool(np.all(rec["done"])):
+                break
+        final = jax.device_get(states)
+        return {"success": np.asarray(final.info["success"]), "diverged": np.asarray(final.info["diverged"]),
+                "steps": np.asarray(final.info["step"]), "texts": texts, "specs": specs, "block_colors": bcol,
+                "bowl_colors": wcol, "records": records, "iteration_seconds": latencies,
+                "final_state_s": np.asarray(final.obs),
+                "reset_keys": np.asarray(jax.random.key_data(self.episode_keys(k_reset, episodes))),  # [E, 2]
+                "spec_override": specs is not None}
+
+
+def write_episode_logs(result: dict, out_dir: str | Path, *, env_name: str, split: str, planner: str,
+                       execute: int, image_size: int, force: bool = False, start_index: int = 0,
+                       paths: list | None = None) -> list[Path]:
+    """One MCAP file per episode (jvf.logs): frames, states, executed actions, plan info, success labels."""
+    from envs.splits import COLOR_NAMES
+    from envs.tasks import ALL_SPECS, TASK_NAMES
+    from jvf import logs
+
+    written = []
+    recs = result["records"]
+    E = len(result["texts"])
+    for e in range(E):
+        spec = result["specs"][e]
+        task = TASK_NAMES[int(spec[0])]
+        b_col = result["bowl_colors"][e][spec[2]] if task == "place" else result["block_colors"][e][spec[2]]
+        path = Path(paths[e]) if paths is not None else logs.episode_path(out_dir, source="plan", env=env_name,
+                                                                           split=split, index=start_index + e)
+        info = {"env": env_name, "split": split, "reset_key": logs.key_to_list(result["reset_keys"][e]),
+                "dt": logs.DEFAULT_DT, "spec_override": bool(result.get("spec_override", False)),
+                "image_size": [image_size, image_size], "source": "plan", "planner": planner, "execute": execute,
+                "episode_index": start_index + e, "batch_episodes": E, "batch_index": e}
+        with logs.EpisodeLogWriter(path, info=info, force=force) as w:
+            w.write_instruction({"task": task, "spec": [int(x) for x in spec],
+                                 "a_color": COLOR_NAMES[int(result["block_colors"][e][spec[1]])],
+                                 "b_color": COLOR_NAMES[int(b_col)]}, result["texts"][e])
+            t = 0
+            for i, rec in enumerate(recs):
+                if rec["done_before"][e]:
+                    break
+                plan = {"planner": planner, "candidate_values": np.nan_to_num(rec["scores"][e], neginf=-1e9,
+                                                                                 posinf=1e9, nan=-1e9).tolist(),
+                        "chosen": max(int(rec["chosen"][e]), 0) if int(rec["chosen"][e]) < len(rec["scores"][e])
+                        else len(rec["scores"][e]) - 1,
+                        "predicted_values": np.nan_to_num(rec["predicted_values"][e], neginf=-1e9).tolist(),
+                        "latency_ms": 1e3 * result["iteration_seconds"][i], "fallback": bool(rec["fallback"][e])}
+                for j in range(execute):
+                    if rec["ended_exec"][e, j]:
+                        break
+                    w.write_step(t, state=rec["s_exec"][e, j], action=rec["chunk"][e, j],
+                                 image=rec["frames"][e] if j == 0 else None, plan=plan if j == 0 else None)
+                    t += 1
+            labels = [{"text": TASK_NAMES[int(ALL_SPECS[j][0])] + f" {int(ALL_SPECS[j][1])}-{int(ALL_SPECS[j][2])}",
+                       "success": bool(recs[-1]["success_all"][e, j])} for j in range(len(ALL_SPECS))]
+            w.write_step(t, state=result["final_state_s"][e], success={
+                "success": bool(result["success"][e]), "labels": labels}, diverged=bool(result["diverged"][e]))
+        written.append(path)
+    return written

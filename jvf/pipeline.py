@@ -1,0 +1,552 @@
+"""Train jvf's models for one env from a generated dataset, stage by stage, and write the checkpoints planners load.
+
+    python -m jvf.pipeline --env drawer --data data/drawer --out checkpoints/drawer --config default \
+        --stages encoder,world_model,prior,value
+
+Stages (each one's output is a checkpoint directory under ``--out``; a stage whose final checkpoint exists is
+skipped, so a killed run resumes at the first unfinished stage):
+
+  encoder      V-JEPA-style pre-training of the ViT on dataset frames (``jvf.jepa``); the EMA target encoder is
+               saved, frozen, as ``encoder/``.
+  world_model  the action-conditioned predictor on windows of frozen latents (``jvf.world_model``), teacher forcing
+               plus rollout loss.
+  prior        the task-agnostic flow-matching chunk prior (``jvf.flow``) on (z_t, s_t, u_t..t+H-1) chunks.
+  value        the language-conditioned value ensemble (``jvf.value``): success BCE over all 16 scene instructions
+               plus the V ranking loss (later beats earlier along successes), on real latents and, for a share of
+               each batch, on latents imagined by the trained world model (what planners score).
+
+The whole dataset lives on the accelerator (uint8 frames), batches are drawn inside the jitted step, and the frozen
+encoder runs inside the step, so a training step never waits on the host. Episodes are split by index: the last
+``heldout_fraction`` of them are never trained on (``jvf.evaluate`` reports on them).
+
+``out/manifest.json`` records the git revision, the command, the configs, the dataset's manifest digest, and each
+stage's final metrics and wall time; it is rewritten (atomically) after every stage.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import hashlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jvf import checkpoint
+from jvf import encoder as enc
+from jvf import flow as flow_mod
+from jvf import jepa
+from jvf import train
+from jvf import value as value_mod
+from jvf import world_model as wm
+
+Array = jax.Array
+STAGES = ("encoder", "world_model", "prior", "value")
+MANIFEST = "manifest.json"
+
+
+class PipelineError(ValueError):
+    """Bad input to the training pipeline (unknown stage or config, missing data or an earlier stage)."""
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Configs
+# --------------------------------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class StageConfig:
+    steps: int
+    batch: int
+    lr: float = 3e-4
+    warmup: int = 100
+    weight_decay: float = 0.04
+
+    def optim(self) -> train.OptimConfig:
+        return train.OptimConfig(lr=self.lr, weight_decay=self.weight_decay, warmup_steps=min(self.warmup, self.steps),
+                                 decay_steps=max(self.steps - min(self.warmup, self.steps), 1))
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    name: str
+    jepa: jepa.JEPAConfig
+    wm: wm.WorldModelConfig
+    flow: flow_mod.FlowConfig
+    value: value_mod.ValueConfig
+    encoder_train: StageConfig
+    wm_train: StageConfig
+    prior_train: StageConfig
+    value_train: StageConfig
+    window: int = 8  # T transitions per world-model training window
+    positive_fraction: float = 0.3  # share of value-BCE examples drawn from (state, instruction) successes
+    imagined_fraction: float = 0.5  # share of value examples whose latent the world model imagines
+    rank_weight: float = 0.5  # V ranking loss weight in the value objective
+    heldout_fraction: float = 0.1
+    seed: int = 0
+
+    @property
+    def encoder(self) -> enc.EncoderConfig:
+        return self.jepa.encoder
+
+
+def _derive(name, ecfg: enc.EncoderConfig, *, jepa_kw, wm_kw, flow_kw, value_kw, stages, **kw) -> PipelineConfig:
+    """Fill the shape fields every model shares with the encoder (grid, token count and width)."""
+    return PipelineConfig(
+        name=name,
+        jepa=jepa.JEPAConfig(encoder=ecfg, **jepa_kw),
+        wm=wm.WorldModelConfig(grid=ecfg.grid, embed_dim=ecfg.dim, **wm_kw),
+        flow=flow_mod.FlowConfig(z_tokens=ecfg.num_tokens, z_dim=ecfg.dim, **flow_kw),
+        value=value_mod.ValueConfig(num_tokens=ecfg.num_tokens, token_dim=ecfg.dim, horizon=flow_kw["H"], **value_kw),
+        **stages, **kw)
+
+
+CONFIGS: dict[str, PipelineConfig] = {
+    # CPU tests: seconds per stage on 16x16 frames.
+    "tiny": _derive(
+        "tiny", enc.EncoderConfig(image_size=16, patch=4, width=32, depth=1, heads=2),
+        jepa_kw=dict(pred_width=32, pred_depth=1, pred_heads=2, block_size=(2, 2)),
+        wm_kw=dict(width=24, depth=1, heads=2, max_steps=8, rollout_steps=2),
+        flow_kw=dict(H=4, width=32, depth=1, heads=2),
+        value_kw=dict(width=32, heads=2, num_queries=2, head_hidden=32, action_embed=8, ensemble_size=3),
+        stages=dict(encoder_train=StageConfig(3, 8, warmup=1), wm_train=StageConfig(3, 4, warmup=1),
+                    prior_train=StageConfig(3, 8, warmup=1), value_train=StageConfig(3, 8, warmup=1)),
+        window=4),
+    # One GPU, minutes per stage; 64x64 frames, 8x8 patch grid.
+    "default": _derive(
+        "default", enc.EncoderConfig(image_size=64, patch=8, width=128, depth=4, heads=4),
+        jepa_kw=dict(),
+        wm_kw=dict(width=192, depth=6, heads=6, max_steps=16, rollout_steps=4),
+        flow_kw=dict(H=10, width=128, depth=4, heads=4),
+        value_kw=dict(width=128, heads=4, num_queries=4, head_hidden=256, ensemble_size=5),
+        stages=dict(encoder_train=StageConfig(4000, 256, lr=1e-3, warmup=200),
+                    wm_train=StageConfig(6000, 64, lr=4e-4, warmup=200),
+                    prior_train=StageConfig(6000, 256, lr=3e-4, warmup=200),
+                    value_train=StageConfig(4000, 256, lr=3e-4, warmup=200)),
+        window=10),
+}
+
+
+def get_config(name: str, **overrides) -> PipelineConfig:
+    if name not in CONFIGS:
+        raise PipelineError(f"unknown config {name!r}; choose one of {', '.join(CONFIGS)}")
+    cfg = CONFIGS[name]
+    for stage, steps in overrides.items():
+        if steps is not None:
+            cfg = dataclasses.replace(cfg, **{stage: dataclasses.replace(getattr(cfg, stage), steps=int(steps))})
+    return cfg
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The dataset on the device, and in-jit samplers
+# --------------------------------------------------------------------------------------------------------------------
+def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]], np.ndarray]) -> dict:
+    """Copy the chosen episodes of a ``jvf.data.Dataset`` to the default device.
+
+    -> {"images" [E, T+1, h, w, 3] u8, "states" [E, T+1, 7], "actions" [E, T, 7], "success" [E, T+1, 16] bool,
+        "objects" [E, T+1, 10], "valid" [E] i32, "first_success" [E] i32, "instruction" [E] i32,
+        "text" [E, 16, 384] f32 (MiniLM embedding of every scene instruction as phrased in that episode)}.
+    """
+    rows = {k: [] for k in ("images", "states", "actions", "success", "objects")}
+    texts: list[list[str]] = []
+    for g in episodes:
+        ep = ds.episode(int(g))
+        for k in rows:
+            rows[k].append(np.asarray(ep[k]))
+        texts.append(list(ep["scene_instructions"]))
+    flat = [t for row in texts for t in row]
+    uniq = list(dict.fromkeys(flat))
+    table = dict(zip(uniq, text_embed(uniq)))
+    text = np.stack([np.stack([table[t] for t in row]) for row in texts]).astype(np.float32)  # [E, 16, 384]
+    out = {k: jnp.asarray(np.stack(v)) for k, v in rows.items()}
+    out["success"] = out["success"].astype(jnp.bool_)
+    out.update(valid=jnp.asarray(ds.valid_steps[episodes], jnp.int32),
+               first_success=jnp.asarray(ds.first_success[episodes], jnp.int32),
+               instruction=jnp.asarray(np.asarray([ds.episode(int(g))["instruction"] for g in episodes]), jnp.int32),
+               text=jnp.asarray(text))
+    return out
+
+
+def split_episodes(num_episodes: int, heldout_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """-> (train, heldout) episode indices: held-out = the last ceil(fraction * E) episodes (at least 1 if E > 1)."""
+    n_held = int(np.ceil(heldout_fraction * num_episodes)) if num_episodes > 1 else 0
+    n_held = min(n_held, num_episodes - 1)
+    idx = np.arange(num_episodes)
+    return idx[:num_episodes - n_held], idx[num_episodes - n_held:]
+
+
+def sample_starts(key: Array, valid: Array, length: int, batch: int) -> tuple[Array, Array]:
+    """Uniform over (episode, t) with t + length <= valid[e]. valid [E] -> (ep [B] i32, t [B] i32)."""
+    counts = jnp.maximum(valid - length + 1, 0).astype(jnp.float32)  # [E]
+    k_ep, k_t = jax.random.split(key)
+    ep = jax.random.choice(k_ep, valid.shape[0], (batch,), p=counts / jnp.maximum(counts.sum(), 1.0))
+    t = jnp.floor(jax.random.uniform(k_t, (batch,)) * counts[ep]).astype(jnp.int32)
+    return ep.astype(jnp.int32), jnp.minimum(t, jnp.maximum(counts[ep].astype(jnp.int32) - 1, 0))
+
+
+def gather_window(data: dict, ep: Array, t: Array, length: int) -> dict:
+    """-> {"frames" [B, L+1, h, w, 3] u8, "s" [B, L+1, 7], "a" [B, L, 7]} starting at (ep, t)."""
+    tt = t[:, None] + jnp.arange(length + 1)[None]  # [B, L+1]
+    return {"frames": data["images"][ep[:, None], tt], "s": data["states"][ep[:, None], tt],
+            "a": data["actions"][ep[:, None], tt[:, :-1]]}
+
+
+def encode_frames(enc_params, ecfg: enc.EncoderConfig, frames: Array) -> Array:
+    """frames [..., h, w, 3] u8 -> z [..., N, D] with the frozen encoder (gradients stopped)."""
+    f = lambda x: enc.encode(enc_params, ecfg, x)  # noqa: E731
+    lead = frames.shape[:-3]
+    z = jax.vmap(f)(frames.reshape((-1,) + frames.shape[-3:]))
+    return jax.lax.stop_gradient(z.reshape(lead + z.shape[-2:]))
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Losses drawn from device data
+# --------------------------------------------------------------------------------------------------------------------
+def wm_loss_fn(cfg: PipelineConfig):
+    def loss_fn(params, batch, key):
+        data, enc_params = batch["data"], batch["enc"]
+        ep, t = sample_starts(key, data["valid"], cfg.window, cfg.wm_train.batch)
+        w = gather_window(data, ep, t, cfg.window)
+        z = encode_frames(enc_params, cfg.encoder, w["frames"])  # [B, T+1, N, D]
+        return wm.loss(params, cfg.wm, {"z": z, "s": w["s"], "a": w["a"]})
+
+    return loss_fn
+
+
+def prior_loss_fn(cfg: PipelineConfig):
+    H = cfg.flow.H
+
+    def loss_fn(params, batch, key):
+        data, enc_params = batch["data"], batch["enc"]
+        k_idx, k_flow = jax.random.split(key)
+        ep, t = sample_starts(k_idx, data["valid"], H, cfg.prior_train.batch)
+        tt = t[:, None] + jnp.arange(H)[None]  # [B, H]
+        z = encode_frames(enc_params, cfg.encoder, data["images"][ep, t])  # [B, N, D]
+        fb = {"u": data["actions"][ep[:, None], tt].astype(jnp.float32), "z": z,
+              "s": data["states"][ep, t].astype(jnp.float32)}
+        return flow_mod.loss(params, cfg.flow, fb, k_flow)
+
+    return loss_fn
+
+
+def _imagine(wm_params, wcfg: wm.WorldModelConfig, z0: Array, s0: Array, u: Array, k: Array) -> Array:
+    """Roll the world model out over u [B, H, 7] from (z0 [B, N, D], s0 [B, 7]); -> z_hat at step k [B] (1-based)."""
+    z_hat = jax.vmap(lambda z, s, uu: wm.rollout(wm_params, wcfg, z, s, uu))(z0, s0, u)  # [B, H, N, D]
+    return jnp.take_along_axis(z_hat, (k - 1)[:, None, None, None], axis=1)[:, 0]
+
+
+def value_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: Array, batch: int) -> dict:
+    """BCE examples under all 16 scene instructions + ranking pairs along successes, with latents real or imagined.
+
+    -> {"bce": {"z" [B, N, D], "c" [B, 384], "y" [B]}, "v_rank": {"z_pos", "z_neg" [B', N, D], "c" [B', 384]}}.
+    """
+    H = cfg.flow.H
+    k_st, k_k, k_j, k_pos, k_take, k_im, k_pair, k_pe = jax.random.split(key, 8)
+    # States: windows [start, start + H] so that an imagined latent at start + k exists for k in 1..H.
+    ep, start = sample_starts(k_st, data["valid"], H, batch)
+    k = jax.random.randint(k_k, (batch,), 1, H + 1)  # [B]
+    t = start + k
+    j = jax.random.randint(k_j, (batch,), 0, data["success"].shape[-1])  # instruction row [B]
+    # A share of examples use a (state, instruction) that succeeds there: the episode's own instruction at a step
+    # at or after its first success, when the window reaches it.
+    own = data["instruction"][ep]
+    fs = data["first_success"][ep]
+    can = (fs >= 0) & (fs <= start + H) & (fs >= 1)
+    take = (jax.random.uniform(k_take, (batch,)) < cfg.positive_fraction) & can
+    t = jnp.where(take, jnp.clip(jnp.maximum(t, fs), 1, start + H), t)
+    k = t - start
+    j = jnp.where(take, own, j)
+    y = data["success"][ep, t, j].astype(jnp.float32)
+    c = data["text"][ep, j]  # [B, 384]
+    z_real = encode_frames(enc_params, cfg.encoder, data["images"][ep, t])  # [B, N, D]
+    if wm_params is not None and cfg.imagined_fraction > 0:
+        tt = start[:, None] + jnp.arange(H)[None]
+        z0 = encode_frames(enc_params, cfg.encoder, data["images"][ep, start])
+        z_im = _imagine(wm_params, cfg.wm, z0, data["states"][ep, start], data["actions"][ep[:, None], tt], k)
+        im = jax.random.uniform(k_im, (batch,)) < cfg.imagined_fraction
+        z = jnp.where(im[:, None, None], z_im.astype(z_real.dtype), z_real)
+    else:
+        z = z_real
+    out = {"bce": {"z": z, "c": c, "y": y}}
+    # Ranking pairs: later vs earlier step of a successful episode before its first success, own instruction.
+    fsa = data["first_success"]
+    w = jnp.where(fsa >= 1, fsa, 0).astype(jnp.float32)
+    pe = jax.random.choice(k_pair, fsa.shape[0], (batch // 2,), p=w / jnp.maximum(w.sum(), 1.0))
+    u2 = jax.random.uniform(k_pe, (batch // 2, 2))
+    f = fsa[pe].astype(jnp.float32)
+    a_ = jnp.floor(u2[:, 0] * (f + 1)).astype(jnp.int32)
+    b_ = jnp.floor(u2[:, 1] * (f + 1)).astype(jnp.int32)
+    lo, hi = jnp.minimum(a_, b_), jnp.maximum(a_, b_)
+    hi = jnp.where(hi == lo, jnp.minimum(lo + 1, fsa[pe]), hi)
+    lo = jnp.where(hi == lo, jnp.maximum(hi - 1, 0), lo)
+    zz = encode_frames(enc_params, cfg.encoder, jnp.stack([data["images"][pe, hi], data["images"][pe, lo]]))
+    out["v_rank"] = {"z_pos": zz[0], "z_neg": zz[1], "c": data["text"][pe, data["instruction"][pe]],
+                     "w": (w.sum() > 0).astype(jnp.float32)}
+    return out
+
+
+def value_loss_fn(cfg: PipelineConfig):
+    vcfg = cfg.value
+
+    def loss_fn(params, batch, key):
+        b = value_batch(cfg, batch["data"], batch["enc"], batch.get("wm"), key, cfg.value_train.batch)
+        bce = value_mod.bce_loss(params, vcfg, b["bce"])
+        rank = value_mod.v_rank_loss(params, vcfg, b["v_rank"]) * b["v_rank"]["w"]
+        return bce + cfg.rank_weight * rank, {"bce": bce, "v_rank": rank, "pos_rate": b["bce"]["y"].mean()}
+
+    return loss_fn
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Stages
+# --------------------------------------------------------------------------------------------------------------------
+def _loop(name: str, step_fn, state, batch, steps: int, *, log_every: int, progress: bool, log: list,
+          max_seconds: float | None = None):
+    """Run ``steps`` steps (fewer if ``max_seconds`` of wall time pass first; the metrics say how many ran)."""
+    from tqdm.auto import tqdm
+
+    t0 = time.perf_counter()
+    bar = tqdm(range(steps), desc=name, disable=not progress, mininterval=2.0)
+    last = {}
+    done = 0
+    for i in bar:
+        state, m = step_fn(state, batch)
+        done = i + 1
+        out_of_time = max_seconds is not None and i % 10 == 9 and time.perf_counter() - t0 > max_seconds
+        if (i + 1) % log_every == 0 or i + 1 == steps or out_of_time:
+            last = {k: float(v) for k, v in jax.device_get(m).items()}
+            if not all(np.isfinite(v) for v in last.values()):
+                raise PipelineError(f"{name}: non-finite metrics at step {i + 1}: {last}")
+            log.append({"step": i + 1, **last})
+            bar.set_postfix(loss=f"{last.get('loss', float('nan')):.4f}")
+        if out_of_time:
+            print(f"[jvf] {name}: stopping after {done}/{steps} steps (time budget {max_seconds:.0f} s)", flush=True)
+            break
+    jax.block_until_ready(state)
+    return state, dict(last, steps_done=done), time.perf_counter() - t0
+
+
+def train_encoder(cfg: PipelineConfig, data: dict, key: Array, *, progress=True, log_every=100, max_seconds=None):
+    """-> (frozen encoder params (the EMA target), metrics, log). Frames are drawn uniformly from valid steps."""
+    sc = cfg.encoder_train
+    opt = train.make_optimizer(sc.optim())
+    state = jax.jit(jepa.init_state, static_argnums=(1, 2))(key, cfg.jepa, opt)
+    jstep = jepa.make_train_step(cfg.jepa, opt)
+
+    @jax.jit
+    def draw(d, k):
+        ep, t = sample_starts(k, d["valid"] + 1, 1, sc.batch)
+        return d["images"][ep, t]
+
+    def step_fn(st, d):
+        return jstep(st, draw(d, jax.random.fold_in(key, st.step)))
+
+    log: list = []
+    print(f"[jvf] encoder: compiling the JEPA step ({sc.batch} frames/step)", flush=True)
+    state, last, secs = _loop("encoder", step_fn, state, data, sc.steps, log_every=log_every, progress=progress,
+                              log=log, max_seconds=max_seconds)
+    return state.target, dict(last, seconds=secs, steps=sc.steps), log
+
+
+def _train_with(name: str, cfg: PipelineConfig, sc: StageConfig, params, loss_fn, batch, key, *, progress,
+                log_every, labels_fn=None, max_seconds=None):
+    opt_cfg = sc.optim()
+    tx = train.make_optimizer(opt_cfg)
+    if labels_fn is not None:
+        tx = labels_fn(tx)
+    state = train.init_train_state(key, params, tx)
+    step = train.make_train_step(loss_fn, tx, schedule=train.make_schedule(opt_cfg))
+    print(f"[jvf] {name}: compiling the train step (batch {sc.batch})", flush=True)
+    log: list = []
+    state, last, secs = _loop(name, step, state, batch, sc.steps, log_every=log_every, progress=progress, log=log,
+                              max_seconds=max_seconds)
+    return state.params, dict(last, seconds=secs, steps=sc.steps), log
+
+
+def train_world_model(cfg, data, enc_params, key, *, progress=True, log_every=100, max_seconds=None):
+    params = jax.jit(wm.init, static_argnums=1)(key, cfg.wm)
+    return _train_with("world_model", cfg, cfg.wm_train, params, wm_loss_fn(cfg), {"data": data, "enc": enc_params},
+                       jax.random.fold_in(key, 1), progress=progress, log_every=log_every, max_seconds=max_seconds)
+
+
+def fit_prior_normalizer(cfg: PipelineConfig, data: dict) -> dict:
+    valid = np.asarray(data["valid"])
+    acts = np.asarray(data["actions"])
+    sts = np.asarray(data["states"])
+    u = np.concatenate([acts[e, :valid[e]] for e in range(len(valid))])  # [M, 7]
+    s = np.concatenate([sts[e, :valid[e] + 1] for e in range(len(valid))])
+    return flow_mod.fit_normalizer(jnp.asarray(u), jnp.asarray(s))
+
+
+def train_prior(cfg, data, enc_params, key, *, progress=True, log_every=100, max_seconds=None):
+    params = flow_mod.set_normalizer(jax.jit(flow_mod.init, static_argnums=1)(key, cfg.flow),
+                                     fit_prior_normalizer(cfg, data))
+    return _train_with("prior", cfg, cfg.prior_train, params, prior_loss_fn(cfg), {"data": data, "enc": enc_params},
+                       jax.random.fold_in(key, 1), progress=progress, log_every=log_every,
+                       labels_fn=flow_mod.freeze_norm, max_seconds=max_seconds)
+
+
+def train_value(cfg, data, enc_params, wm_params, key, *, progress=True, log_every=100, max_seconds=None):
+    params = jax.jit(value_mod.init, static_argnums=1)(key, cfg.value)
+    batch = {"data": data, "enc": enc_params, "wm": wm_params}
+    return _train_with("value", cfg, cfg.value_train, params, value_loss_fn(cfg), batch, jax.random.fold_in(key, 1),
+                       progress=progress, log_every=log_every, max_seconds=max_seconds)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Checkpoint layout
+# --------------------------------------------------------------------------------------------------------------------
+STAGE_CFG = {"encoder": (enc.EncoderConfig, lambda c: c.encoder), "world_model": (wm.WorldModelConfig, lambda c: c.wm),
+             "prior": (flow_mod.FlowConfig, lambda c: c.flow), "value": (value_mod.ValueConfig, lambda c: c.value)}
+
+
+def stage_done(out: Path, stage: str) -> bool:
+    return checkpoint.latest_step(str(out / stage)) is not None
+
+
+def load_stage(out: str | os.PathLike, stage: str, expected_cfg=None):
+    """-> (params, cfg) of a finished stage; CheckpointError naming the field on any mismatch or corruption."""
+    cls, _ = STAGE_CFG[stage]
+    d = Path(out) / stage
+    if checkpoint.latest_step(str(d)) is None:
+        raise checkpoint.CheckpointError(f"no {stage} checkpoint under {str(d)!r}")
+    params, cfg, _ = checkpoint.load(str(d), cfg_cls=cls, expected_cfg=expected_cfg)
+    return jax.tree_util.tree_map(jnp.asarray, params), cfg
+
+
+def _git_revision() -> str:
+    import subprocess
+
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                             cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()
+        return rev
+    except (OSError, subprocess.CalledProcessError):
+        return os.environ.get("JVF_GIT_REV", "unknown")
+
+
+def _read_manifest(out: Path) -> dict:
+    p = out / MANIFEST
+    if p.is_file():
+        with open(p) as f:
+            return json.load(f)
+    return {}
+
+
+def _write_manifest(out: Path, manifest: dict) -> None:
+    checkpoint.atomic_write(str(out / MANIFEST), json.dumps(manifest, indent=1, default=str).encode())
+
+
+def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: PipelineConfig, *,
+        stages=STAGES, text_table: str | None = None, progress: bool = True, command: str | None = None,
+        budgets: dict | None = None) -> dict:
+    """Run the requested stages in order (skipping finished ones) and return the manifest."""
+    from jvf import data as data_mod
+
+    bad = [s for s in stages if s not in STAGES]
+    if bad:
+        raise PipelineError(f"unknown stage(s) {bad}; stages are {', '.join(STAGES)}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        ds = data_mod.Dataset(data_dir)
+    except data_mod.DataError as e:
+        raise PipelineError(f"dataset: {e}") from None
+    if ds.config["env"] != env:
+        raise PipelineError(f"dataset {str(data_dir)!r} is for env {ds.config['env']!r}, not {env!r}")
+    if ds.image_size != cfg.encoder.image_size:
+        raise PipelineError(f"dataset frames are {ds.image_size}px but config {cfg.name!r} expects "
+                            f"{cfg.encoder.image_size}px; regenerate with --image-size {cfg.encoder.image_size}")
+    train_eps, held_eps = split_episodes(len(ds), cfg.heldout_fraction)
+    if text_table:
+        from jvf.language import TextTable
+
+        embed = TextTable(text_table).embed
+    else:
+        from jvf.language import default_encoder
+
+        embed = default_encoder().embed
+    print(f"[jvf] loading {len(train_eps)} training episodes of {str(data_dir)!r} onto {jax.devices()[0]}", flush=True)
+    data = load_device_data(ds, train_eps, embed)
+
+    manifest = _read_manifest(out)
+    data_digest = hashlib.sha256(json.dumps(ds.manifest["shards"], sort_keys=True).encode()).hexdigest()
+    if manifest.get("data_digest") not in (None, data_digest):
+        raise PipelineError(f"{str(out)!r} was trained on a different dataset; choose another --out or delete it")
+    manifest.update(
+        format="jvf.pipeline/1", env=env, config=cfg.name, configs=checkpoint.config_to_json(cfg),
+        data_dir=str(data_dir), data_digest=data_digest, data_config=ds.config, data_counts=ds.manifest.get("counts"),
+        train_episodes=[int(train_eps[0]), int(train_eps[-1]) + 1],
+        heldout_episodes=[int(held_eps[0]), int(held_eps[-1]) + 1] if len(held_eps) else [],
+        backend=jax.default_backend(), device=getattr(jax.devices()[0], "device_kind", str(jax.devices()[0])))
+    manifest.setdefault("stages", {})
+    key = jax.random.key(cfg.seed)
+    enc_params = wm_params = None
+    for i, stage in enumerate(STAGES):
+        if stage in stages and not stage_done(out, stage):
+            k = jax.random.fold_in(key, i)
+            kw = {"progress": progress, "max_seconds": (budgets or {}).get(stage)}
+            if stage == "encoder":
+                params, metrics, log = train_encoder(cfg, data, k, **kw)
+            elif stage == "world_model":
+                params, metrics, log = train_world_model(cfg, data, enc_params, k, **kw)
+            elif stage == "prior":
+                params, metrics, log = train_prior(cfg, data, enc_params, k, **kw)
+            else:
+                params, metrics, log = train_value(cfg, data, enc_params, wm_params, k, **kw)
+            checkpoint.save(str(out / stage), metrics["steps_done"], jax.device_get(params), STAGE_CFG[stage][1](cfg),
+                            metrics=metrics)
+            checkpoint.atomic_write(str(out / stage / "train_log.json"), json.dumps(log, indent=1).encode())
+            manifest["stages"][stage] = {
+                "metrics": metrics, "git_revision": _git_revision(), "command": command or " ".join(sys.argv),
+                "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+            _write_manifest(out, manifest)
+            print(f"[jvf] {stage}: done in {metrics['seconds']:.1f} s, final "
+                  + ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if k not in ("seconds", "steps")), flush=True)
+        if stage == "encoder" and stage_done(out, stage):
+            enc_params, _ = load_stage(out, "encoder", cfg.encoder)
+        if stage == "world_model" and stage_done(out, stage):
+            wm_params, _ = load_stage(out, "world_model", cfg.wm)
+        if stage != "encoder" and stage in stages and enc_params is None:
+            raise PipelineError(f"stage {stage!r} needs the encoder; run the encoder stage first")
+    _write_manifest(out, manifest)
+    return manifest
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m jvf.pipeline", description=__doc__.split("\n")[0])
+    ap.add_argument("--env", required=True)
+    ap.add_argument("--data", required=True, help="dataset directory made by `python -m jvf.data generate`")
+    ap.add_argument("--out", required=True, help="checkpoint directory (e.g. checkpoints/<env>)")
+    ap.add_argument("--config", default="default", help=f"one of {', '.join(CONFIGS)}")
+    ap.add_argument("--stages", default=",".join(STAGES))
+    ap.add_argument("--text-table", default=None, help="npz from `python -m jvf.language table` (no MiniLM needed)")
+    for st in ("encoder", "wm", "prior", "value"):
+        ap.add_argument(f"--{st}-steps", type=int, default=None)
+    ap.add_argument("--budget", default="", help="per-stage wall-time caps in s, e.g. encoder=40,world_model=90")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        cfg = get_config(args.config, encoder_train=args.encoder_steps, wm_train=args.wm_steps,
+                         prior_train=args.prior_steps, value_train=args.value_steps)
+        stages = [s for s in args.stages.split(",") if s]
+        try:
+            budgets = {k: float(v) for k, v in (item.split("=") for item in args.budget.split(",") if item)}
+        except ValueError:
+            raise PipelineError(f"--budget must look like encoder=40,world_model=90, got {args.budget!r}") from None
+        run(args.env, args.data, args.out, cfg, stages=stages, text_table=args.text_table, budgets=budgets,
+            progress=not args.no_progress, command="python -m jvf.pipeline " + " ".join(argv or sys.argv[1:]))
+    except (PipelineError, checkpoint.CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

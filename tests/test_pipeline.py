@@ -1,0 +1,119 @@
+"""The training pipeline, the offline metrics and the plan CLI end to end, on a synthetic dataset with tiny configs.
+
+One session-scoped tiny training run feeds every test here (compiled once); the plan CLI test compiles the MPC
+program once more (MJX step + renderer + planner) and checks the log it writes.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jvf import checkpoint, evaluate, language, pipeline
+
+
+def test_every_stage_writes_a_checkpoint_and_the_manifest(tiny_run):
+    ds, out, cfg, manifest = tiny_run
+    for stage in pipeline.STAGES:
+        assert checkpoint.latest_step(str(out / stage)) == getattr(cfg, {"encoder": "encoder_train",
+                                                                          "world_model": "wm_train",
+                                                                          "prior": "prior_train",
+                                                                          "value": "value_train"}[stage]).steps
+        m = manifest["stages"][stage]["metrics"]
+        assert all(np.isfinite(v) for v in m.values())
+    on_disk = json.loads((out / pipeline.MANIFEST).read_text())
+    assert on_disk["config"] == "tiny" and on_disk["env"] == "drawer"
+    assert on_disk["train_episodes"] == [0, 7] and on_disk["heldout_episodes"] == [7, 8]
+    assert set(on_disk["stages"]) == set(pipeline.STAGES)
+    assert on_disk["data_digest"]
+
+
+def test_finished_stages_are_skipped_and_weights_kept(tiny_run, tmp_path):
+    ds, out, cfg, _ = tiny_run
+    copy = tmp_path / "drawer"
+    shutil.copytree(out, copy)
+    before = {s: (copy / s / "latest").read_text() for s in pipeline.STAGES}
+    p0, _ = pipeline.load_stage(copy, "value")
+    pipeline.run("drawer", ds, copy, cfg, progress=False)
+    assert {s: (copy / s / "latest").read_text() for s in pipeline.STAGES} == before
+    p1, _ = pipeline.load_stage(copy, "value")
+    assert all(np.array_equal(a, b) for a, b in zip(jax_leaves(p0), jax_leaves(p1)))
+
+
+def jax_leaves(tree):
+    import jax
+
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def test_pipeline_refuses_wrong_inputs(tiny_run, tmp_path):
+    ds, out, cfg, _ = tiny_run
+    with pytest.raises(pipeline.PipelineError, match="env 'drawer', not 'pick'"):
+        pipeline.run("pick", ds, tmp_path / "x", cfg, progress=False)
+    with pytest.raises(pipeline.PipelineError, match="16px but config 'default' expects 64px"):
+        pipeline.run("drawer", ds, tmp_path / "y", pipeline.get_config("default"), progress=False)
+    with pytest.raises(pipeline.PipelineError, match="unknown stage"):
+        pipeline.run("drawer", ds, tmp_path / "z", cfg, stages=["encoder", "decoder"], progress=False)
+    with pytest.raises(pipeline.PipelineError, match="unknown config"):
+        pipeline.get_config("huge")
+    assert pipeline.main(["--env", "drawer", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "o"),
+                          "--config", "tiny"]) == 2
+
+
+def test_corrupt_stage_checkpoint_is_named(tiny_run, tmp_path):
+    _, out, cfg, _ = tiny_run
+    copy = tmp_path / "drawer"
+    shutil.copytree(out, copy)
+    step_dir = copy / "prior" / (copy / "prior" / "latest").read_text().strip()
+    f = step_dir / checkpoint.PARAMS_FILE
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    f.write_bytes(bytes(data))
+    with pytest.raises(checkpoint.CheckpointError, match="params.safetensors"):
+        pipeline.load_stage(copy, "prior")
+    with pytest.raises(checkpoint.CheckpointError):
+        pipeline.load_stage(copy, "world_model", expected_cfg=cfg.wm.__class__(grid=(4, 4), embed_dim=32, width=48,
+                                                                               depth=1, heads=2))
+
+
+def test_offline_metrics_run_on_heldout(tiny_run):
+    ds, out, cfg, _ = tiny_run
+    res = evaluate.evaluate(str(out), str(ds), what=("wm", "value", "prior"))
+    assert res["heldout_episodes"] == 1
+    h1 = res["world_model"]["h1"]
+    assert h1["model_l1"] > 0 and h1["copy_last_l1"] >= 0
+    assert 0.0 <= res["prior"]["flow_steps"]["10"]["in_bounds"] <= 1.0
+    assert res["value"]["states"] > 0
+
+
+def test_statistics_against_hand_computed_cases():
+    # AUC: 3 positives, 2 negatives; pairs won: (0.9 > 0.1, 0.9 > 0.4), (0.8 > both), (0.3 > 0.1) -> 5 of 6.
+    assert evaluate.auc(np.array([0.9, 0.8, 0.3, 0.1, 0.4]), np.array([1, 1, 1, 0, 0])) == pytest.approx(5 / 6)
+    assert evaluate.auc(np.array([1.0, 1.0]), np.array([1, 0])) == pytest.approx(0.5)  # a tie counts half
+    assert np.isnan(evaluate.auc(np.array([1.0, 2.0]), np.array([1, 1])))
+    assert evaluate.spearman(np.arange(5), np.arange(5) ** 3) == pytest.approx(1.0)
+    assert evaluate.spearman(np.arange(5), -np.arange(5)) == pytest.approx(-1.0)
+    lo, hi = evaluate.wilson(8, 8)
+    assert lo == pytest.approx(0.6756, abs=1e-3) and hi == pytest.approx(1.0)
+    x = np.random.default_rng(0).normal(size=(200, 5))
+    y = x @ np.array([[1.0], [2.0], [0.0], [-1.0], [0.5]])
+    assert evaluate.ridge_r2(x[:150], y[:150], x[150:], y[150:], lam=1e-6)[0] == pytest.approx(1.0, abs=1e-4)
+
+
+def test_text_table_round_trip(tmp_path):
+    texts = ["open the drawer", "pick up the red block"]
+    enc = language.default_encoder()
+    path = tmp_path / "t.npz"
+    vecs = enc.embed(texts)
+    np.savez_compressed(path, format=np.asarray(language.TEXT_TABLE_FORMAT), texts=np.asarray(texts),
+                        embeddings=vecs.astype(np.float16))
+    tab = language.TextTable(path)
+    assert np.abs(tab.embed(texts[::-1]) - vecs[::-1]).max() < 1e-3
+    with pytest.raises(language.InstructionError, match="not in the text table"):
+        tab.embed(["stack the blue block on the green block"])
+    (tmp_path / "bad.npz").write_bytes(b"junk")
+    with pytest.raises(language.LanguageModelError, match="unreadable"):
+        language.TextTable(tmp_path / "bad.npz")
