@@ -10,7 +10,8 @@ CONFIG  ?= default
 export JAX_COMPILATION_CACHE_DIR ?= $(HOME)/.cache/jvf/jax
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install test demo bench bench-env bench-data data expert-eval env-grid clean
+.PHONY: install test demo bench bench-env bench-data bench-wm bench-prior bench-plan data expert-eval env-grid clean \
+	train-world-model train-prior train-value train-all eval-offline eval-closed-loop text-table
 
 $(STAMP): pyproject.toml
 	@echo "[jvf] installing into $(VENV) (first run only)"
@@ -29,12 +30,50 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(PYTHON) -m jvf.plan --env drawer
 
-bench: bench-env bench-data
+bench: bench-env bench-data bench-wm bench-prior bench-plan
 
 DATA_DIR ?= data/$(ENV)
+CKPT_DIR ?= checkpoints/$(ENV)
+# CONFIG=tiny trains on 16 px frames in seconds (CPU tests); CONFIG=default on 64 px frames (one GPU, minutes).
+IMAGE_SIZE := $(if $(filter tiny,$(CONFIG)),16,64)
+TRAIN := $(PYTHON) -m jvf.pipeline --env $(ENV) --data $(DATA_DIR) --out $(CKPT_DIR) --config $(CONFIG)
 
 data: $(STAMP)
-	$(PYTHON) -m jvf.data generate --env $(ENV) --episodes $(EPISODES) --out $(DATA_DIR)
+	$(PYTHON) -m jvf.data generate --env $(ENV) --episodes $(EPISODES) --out $(DATA_DIR) --image-size $(IMAGE_SIZE)
+
+$(DATA_DIR)/manifest.json: | $(STAMP)
+	$(PYTHON) -m jvf.data generate --env $(ENV) --episodes $(EPISODES) --out $(DATA_DIR) --image-size $(IMAGE_SIZE)
+
+train-world-model: $(DATA_DIR)/manifest.json
+	$(TRAIN) --stages encoder,world_model
+
+train-prior: $(DATA_DIR)/manifest.json
+	$(TRAIN) --stages encoder,prior
+
+train-value: $(DATA_DIR)/manifest.json
+	$(TRAIN) --stages encoder,world_model,value
+
+train-all: $(DATA_DIR)/manifest.json
+	$(TRAIN) --stages encoder,world_model,prior,value
+
+eval-offline: $(STAMP)
+	$(PYTHON) -m jvf.evaluate --ckpt $(CKPT_DIR) --data $(DATA_DIR) --out experiments/results/offline_$(ENV).json
+
+eval-closed-loop: $(STAMP)
+	$(PYTHON) -m experiments.closed_loop --ckpt $(CKPT_DIR) --env $(ENV) --episodes 100 \
+		--out experiments/results/closed_loop_$(ENV).json
+
+bench-wm: $(STAMP)
+	$(PYTHON) -m experiments.bench_models --what wm --out experiments/results/bench_wm_$$($(PYTHON) -c 'import jax; print(jax.default_backend())').json
+
+bench-prior: $(STAMP)
+	$(PYTHON) -m experiments.bench_models --what prior --out experiments/results/bench_prior_$$($(PYTHON) -c 'import jax; print(jax.default_backend())').json
+
+bench-plan: $(STAMP)
+	$(PYTHON) -m experiments.bench_models --what plan --out experiments/results/bench_plan_$$($(PYTHON) -c 'import jax; print(jax.default_backend())').json
+
+text-table: $(STAMP)
+	$(PYTHON) -m jvf.language table .jvf_text/minilm_table.npz
 
 bench-data: $(STAMP)
 	test -d $(DATA_DIR) || $(PYTHON) -m jvf.data generate --env $(ENV) --episodes 64 --out $(DATA_DIR)

@@ -479,6 +479,9 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
     data_digest = hashlib.sha256(json.dumps(ds.manifest["shards"], sort_keys=True).encode()).hexdigest()
     if manifest.get("data_digest") not in (None, data_digest):
         raise PipelineError(f"{str(out)!r} was trained on a different dataset; choose another --out or delete it")
+    if manifest.get("configs") not in (None, checkpoint.config_to_json(cfg)):
+        raise PipelineError(f"{str(out)!r} holds checkpoints of config {manifest.get('config')!r} with other "
+                            f"settings than {cfg.name!r} now; choose another --out or delete it")
     manifest.update(
         format="jvf.pipeline/1", env=env, config=cfg.name, configs=checkpoint.config_to_json(cfg),
         data_dir=str(data_dir), data_digest=data_digest, data_config=ds.config, data_counts=ds.manifest.get("counts"),

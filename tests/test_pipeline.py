@@ -5,6 +5,7 @@ program once more (MJX step + renderer + planner) and checks the log it writes.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -57,6 +58,8 @@ def test_pipeline_refuses_wrong_inputs(tiny_run, tmp_path):
         pipeline.run("drawer", ds, tmp_path / "y", pipeline.get_config("default"), progress=False)
     with pytest.raises(pipeline.PipelineError, match="unknown stage"):
         pipeline.run("drawer", ds, tmp_path / "z", cfg, stages=["encoder", "decoder"], progress=False)
+    with pytest.raises(pipeline.PipelineError, match="other settings"):
+        pipeline.run("drawer", ds, out, dataclasses.replace(cfg, seed=1), progress=False)
     with pytest.raises(pipeline.PipelineError, match="unknown config"):
         pipeline.get_config("huge")
     assert pipeline.main(["--env", "drawer", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "o"),

@@ -1,0 +1,182 @@
+"""Benchmarks of the models and planners (not tests): world-model training throughput and MFU, rollout latency,
+prior sampling latency, and per-step planning latency of every planner.
+
+    python -m experiments.bench_models --what wm,prior,plan [--ckpt checkpoints/drawer] [--out FILE]
+
+Timings are medians of ``--iters`` calls after one warm-up call (compilation excluded and reported separately),
+with ``block_until_ready``. FLOPs come from XLA's cost analysis of the compiled program (the work XLA will actually
+do, not a formula). MFU = FLOPs per step / step time / the card's dense bf16 peak (NVIDIA datasheets: H100 SXM and
+H200 989 TFLOP/s); on CPU no MFU is reported. Without --ckpt the models are randomly initialised at the default
+config's sizes (timing does not depend on the weights).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.common import provenance, write_json
+from jvf import encoder as enc
+from jvf import flow as flow_mod
+from jvf import pipeline, planners, train
+from jvf import value as value_mod
+from jvf import world_model as wm
+
+PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
+
+
+def _peak() -> float | None:
+    kind = getattr(jax.devices()[0], "device_kind", "")
+    for k, v in PEAK_BF16.items():
+        if k in kind:
+            return v
+    return None
+
+
+def _time(fn, *args, iters: int = 10):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    ts = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), compile_s
+
+
+def _flops(jitted, *args) -> float | None:
+    try:
+        ca = jitted.lower(*args).compile().cost_analysis()
+        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+        return float(ca.get("flops")) if ca and ca.get("flops") else None
+    except Exception:  # cost analysis is best-effort across backends
+        return None
+
+
+def _models(cfg: pipeline.PipelineConfig, ckpt: str | None):
+    if ckpt:
+        return {s: pipeline.load_stage(ckpt, s)[0] for s in pipeline.STAGES}
+    k = jax.random.key(0)
+    return {"encoder": enc.init(k, cfg.encoder), "world_model": wm.init(k, cfg.wm),
+            "prior": flow_mod.init(k, cfg.flow), "value": value_mod.init(k, cfg.value)}
+
+
+def bench_wm(cfg, params, *, batches=(64, 256), iters=10) -> dict:
+    out = {"config": {"width": cfg.wm.width, "depth": cfg.wm.depth, "tokens_per_step": cfg.wm.tokens_per_step,
+                      "window": cfg.window}}
+    dtype = train.default_compute_dtype()
+    opt = cfg.wm_train.optim()
+    for B in batches:
+        T = cfg.window
+        rng = np.random.default_rng(0)
+        batch = {"z": jnp.asarray(rng.standard_normal((B, T + 1, cfg.wm.num_patches, cfg.wm.embed_dim)), jnp.float32),
+                 "s": jnp.asarray(rng.standard_normal((B, T + 1, 7)), jnp.float32),
+                 "a": jnp.asarray(rng.standard_normal((B, T, 7)), jnp.float32)}
+        step = train.world_model_train_step(cfg.wm, opt, jnp.dtype(dtype).name)
+        state = train.init_world_model_state_jit(jax.random.key(1), cfg.wm, opt)
+        flops = _flops(step, state, batch)
+        t0 = time.perf_counter()
+        state, m = step(state, batch)
+        jax.block_until_ready(m)
+        compile_s = time.perf_counter() - t0
+        ts = []
+        for _ in range(iters):
+            t0 = time.perf_counter()
+            state, m = step(state, batch)
+            jax.block_until_ready(m)
+            ts.append(time.perf_counter() - t0)
+        dt = float(np.median(ts))
+        tokens = B * T * cfg.wm.tokens_per_step
+        peak = _peak()
+        out[f"train_B{B}"] = {"step_ms": 1e3 * dt, "tokens_per_s": tokens / dt, "flops_per_step": flops,
+                              "achieved_tflops": flops / dt / 1e12 if flops else None,
+                              "mfu": flops / dt / peak if (flops and peak) else None, "compile_s": compile_s,
+                              "compute_dtype": jnp.dtype(dtype).name}
+    z0 = jnp.zeros((cfg.wm.num_patches, cfg.wm.embed_dim), jnp.float32)
+    s0 = jnp.zeros((7,), jnp.float32)
+    for K in (64, 256):
+        u = jnp.zeros((K, cfg.flow.H, 7), jnp.float32)
+        roll = jax.jit(jax.vmap(lambda uu, p: wm.rollout(p, cfg.wm, z0, s0, uu), in_axes=(0, None)))
+        for name, p in (("f32", params), ("bf16", train.cast_floating(params, jnp.bfloat16))):
+            dt, c = _time(roll, u, p, iters=iters)
+            out[f"rollout_K{K}_H{cfg.flow.H}_{name}"] = {"ms": 1e3 * dt, "compile_s": c}
+    return out
+
+
+def bench_prior(cfg, params, *, iters=10) -> dict:
+    out = {}
+    z = jnp.zeros((cfg.flow.z_tokens, cfg.flow.z_dim), jnp.float32)
+    s = jnp.zeros((7,), jnp.float32)
+    for n in (1, 2, 5, 10, 20):
+        f = jax.jit(lambda key, p, n=n: jax.vmap(lambda k: flow_mod.sample(p, cfg.flow, k, z, s, n))(
+            jax.random.split(key, 64)))
+        dt, c = _time(f, jax.random.key(0), params, iters=iters)
+        out[f"sample_K64_H{cfg.flow.H}_steps{n}"] = {"ms": 1e3 * dt, "compile_s": c}
+    return out
+
+
+def bench_plan(cfg, models_params, *, Ks=(16, 64, 256), iters=5) -> dict:
+    from jvf import mpc
+
+    out = {}
+    ep = models_params["encoder"]
+    models = planners.from_jvf(models_params["world_model"], cfg.wm, models_params["value"], cfg.value,
+                               models_params["prior"], cfg.flow)
+    frozen = enc.frozen(ep, cfg.encoder)
+    c = jnp.asarray(np.random.default_rng(0).standard_normal(384), jnp.float32)
+    c = c / jnp.linalg.norm(c)
+    frame = jnp.zeros((cfg.encoder.image_size, cfg.encoder.image_size, 3), jnp.uint8)
+    s = jnp.zeros((7,), jnp.float32)
+    settings = [(p, K, {}) for p in ("select", "guided", "cem") for K in Ks]
+    settings.append(("cem", 800, {"iterations": 10}))  # V-JEPA 2-AC's CEM: 800 samples x 10 iterations
+    for planner, K, kw in settings:
+        pcfg = mpc.planner_config(planner, cfg.flow.H, K=K, **kw)
+        plan_fn = planners.make_planner(pcfg)
+        pstate = planners.init_state(pcfg)
+
+        @jax.jit
+        def step(models, frozen, frame, s, c, key, pstate=pstate, plan_fn=plan_fn):
+            z = frozen.encode(frame)  # encode + propose + rollout + score, the whole per-step planning work
+            chunk, _, info = plan_fn(models, pstate, {"z": z, "s": s}, c, key)
+            return chunk, info["chosen_score"]
+
+        dt, comp = _time(step, models, frozen, frame, s, c, jax.random.key(0), iters=iters)
+        out[f"{planner}_K{K}" + ("_it10" if planner == "cem" else "")] = {"ms_per_step": 1e3 * dt, "compile_s": comp,
+                                                                          "H": cfg.flow.H}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.bench_models", description=__doc__.split("\n")[0])
+    ap.add_argument("--what", default="wm,prior,plan")
+    ap.add_argument("--config", default="default")
+    ap.add_argument("--ckpt", default=None)
+    ap.add_argument("--Ks", default="16,64,256")
+    ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--out", default=None, help="default: experiments/results/bench_models_<backend>.json")
+    args = ap.parse_args(argv)
+    cfg = pipeline.get_config(args.config)
+    params = _models(cfg, args.ckpt)
+    res: dict = {"provenance": provenance(), "config": args.config, "ckpt": args.ckpt}
+    what = args.what.split(",")
+    if "wm" in what:
+        print("[jvf] bench: world model (training step, rollout)", flush=True)
+        res["world_model"] = bench_wm(cfg, params["world_model"], iters=args.iters)
+    if "prior" in what:
+        print("[jvf] bench: flow prior sampling", flush=True)
+        res["prior"] = bench_prior(cfg, params["prior"], iters=args.iters)
+    if "plan" in what:
+        print("[jvf] bench: planners (per-step latency)", flush=True)
+        res["plan"] = bench_plan(cfg, params, Ks=tuple(int(k) for k in args.Ks.split(",")),
+                                 iters=max(3, args.iters // 2))
+    out = args.out or f"experiments/results/bench_models_{jax.default_backend()}.json"
+    write_json(out, res)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
