@@ -14,16 +14,17 @@ T=.jvf_text/minilm_table.npz; D=/tmp/data/$ENV; C=checkpoints/$ENV
 step() { local name=$1 limit=$2; shift 2; local t0=$SECONDS
   timeout "$limit" "$@" > "$OUT/$name.log" 2>&1; local rc=$?
   echo "[gpu_run] $name rc=$rc $((SECONDS - t0))s"; tail -4 "$OUT/$name.log"; }
-step data "${DATA_S:-150}" python3 -m jvf.data generate --env "$ENV" --episodes "$EPISODES" --batch 512 \
-  --shard-episodes 512 --out "$D" --no-progress --log-fraction 0.004 --log-dir "$OUT/mcap"
+step data "${DATA_S:-140}" python3 -m jvf.data generate --env "$ENV" --episodes "$EPISODES" --batch 256 \
+  --shard-episodes 256 --out "$D" --no-progress --log-fraction 0.004 --log-dir "$OUT/mcap"
 step train "${TRAIN_S:-230}" python3 -m jvf.pipeline --env "$ENV" --data "$D" --out "$C" --config default \
-  --text-table "$T" --no-progress --budget "${BUDGET:-encoder=30,world_model=70,prior=35,value=40}" ${TRAIN_ARGS:-}
+  --text-table "$T" --no-progress --budget "${BUDGET:-encoder=25,world_model=60,prior=30,value=35}" ${TRAIN_ARGS:-}
 pack() { tar -cf "$OUT/ckpt_a.tar" "$C/manifest.json" "$C/encoder" "$C/world_model" "$D/manifest.json" 2>/dev/null
   tar -cf - "$C/prior" "$C/value" 2>/dev/null | split -b 15m - "$OUT/ckpt_b.tar.part-"; }  # files come back <= 16 MiB
 pack
-step closed_loop "${CL_S:-150}" python3 -m experiments.closed_loop --ckpt "$C" --env "$ENV" --planners select,guided \
-  --episodes 100 --batch 100 --text-table "$T" --out "$OUT/closed_loop_$ENV.json"
-step evaluate "${EVAL_S:-60}" python3 -m jvf.evaluate --ckpt "$C" --data "$D" --text-table "$T" \
+step closed_loop "${CL_S:-110}" python3 -m experiments.closed_loop --ckpt "$C" --env "$ENV" --planners select,guided \
+  --episodes 100 --batch 25 --text-table "$T" --out "$OUT/closed_loop_$ENV.json"
+step evaluate "${EVAL_S:-45}" python3 -m jvf.evaluate --ckpt "$C" --data "$D" --text-table "$T" \
   --out "$OUT/offline_$ENV.json"
+step bench "${BENCH_S:-45}" python3 -m experiments.bench_models --ckpt "$C" --iters 5 --out "$OUT/bench_models_gpu.json"
 tar -cf "$OUT/logs.tar" -C "$OUT" $(cd "$OUT" && ls *.log mcap 2>/dev/null) && rm -rf "$OUT"/*.log "$OUT/mcap"
 ls -la "$OUT"

@@ -118,6 +118,18 @@ CONFIGS: dict[str, PipelineConfig] = {
         stages=dict(encoder_train=StageConfig(3, 8, warmup=1), wm_train=StageConfig(3, 4, warmup=1),
                     prior_train=StageConfig(3, 8, warmup=1), value_train=StageConfig(3, 8, warmup=1)),
         window=4),
+    # A 2-core CPU, about 5-15 minutes per stage; 64x64 frames, 8x8 patch grid, narrower and shallower models.
+    "small": _derive(
+        "small", enc.EncoderConfig(image_size=64, patch=8, width=64, depth=2, heads=4),
+        jepa_kw=dict(pred_width=64, pred_depth=1, pred_heads=4),
+        wm_kw=dict(width=96, depth=3, heads=4, max_steps=16, rollout_steps=3),
+        flow_kw=dict(H=10, width=64, depth=2, heads=4),
+        value_kw=dict(width=64, heads=4, num_queries=2, head_hidden=128, action_embed=16, ensemble_size=3),
+        stages=dict(encoder_train=StageConfig(800, 64, lr=1e-3, warmup=50),
+                    wm_train=StageConfig(800, 16, lr=6e-4, warmup=50),
+                    prior_train=StageConfig(1500, 64, lr=5e-4, warmup=50),
+                    value_train=StageConfig(800, 64, lr=5e-4, warmup=50)),
+        window=10),
     # One GPU, minutes per stage; 64x64 frames, 8x8 patch grid.
     "default": _derive(
         "default", enc.EncoderConfig(image_size=64, patch=8, width=128, depth=4, heads=4),
