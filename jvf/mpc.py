@@ -140,7 +140,8 @@ class Runner:
         record = {"frames": frames, "s": s, "s_exec": jnp.swapaxes(s_exec, 0, 1),  # [E, execute, 7]
                   "ended_exec": jnp.swapaxes(frozen_exec, 0, 1),  # [E, execute]
                   "chunk": chunk, "done_before": done0, "scores": info["scores"],
-                  "chosen": info["chosen"], "predicted_values": info["predicted_values"],
+                  "chosen": info["chosen"], "chosen_score": info["chosen_score"],
+                  "predicted_values": info["predicted_values"],
                   "fallback": info["fallback"], "success": states.info["success"], "done": states.done > 0.5,
                   "diverged": states.info["diverged"], "success_all": jax.vmap(self.env.success_all)(states)}
         return states, pstates, record
@@ -238,17 +239,27 @@ def write_episode_logs(result: dict, out_dir: str | Path, *, env_name: str, spli
             for i, rec in enumerate(recs):
                 if rec["done_before"][e]:
                     break
-                plan = {"planner": planner, "candidate_values": np.nan_to_num(rec["scores"][e], neginf=-1e9,
-                                                                                 posinf=1e9, nan=-1e9).tolist(),
-                        "chosen": max(int(rec["chosen"][e]), 0) if int(rec["chosen"][e]) < len(rec["scores"][e])
-                        else len(rec["scores"][e]) - 1,
-                        "predicted_values": np.nan_to_num(rec["predicted_values"][e], neginf=-1e9).tolist(),
+                scores = np.asarray(rec["scores"][e], np.float64)
+                chosen = int(rec["chosen"][e])
+                if chosen == len(scores):  # CEM: the returned chunk is the final mean, logged as candidate K
+                    scores = np.append(scores, rec["chosen_score"][e])
+                bad = ~np.isfinite(scores)
+                # JSON holds no NaN/inf: non-finite candidate values are logged as -1e9 and counted.
+                plan = {"planner": planner, "candidate_values": np.where(bad, -1e9, scores).tolist(),
+                        "chosen": max(chosen, 0), "nonfinite_candidates": int(bad.sum()),
+                        "predicted_values": np.nan_to_num(rec["predicted_values"][e], nan=-1e9, neginf=-1e9,
+                                                          posinf=1e9).tolist(),
                         "latency_ms": 1e3 * result["iteration_seconds"][i], "fallback": bool(rec["fallback"][e])}
+                warn = None
+                if bool(rec["fallback"][e]):
+                    warn = {"message": "every candidate scored non-finite; executing the hold chunk (no motion, "
+                                       "gripper unchanged)", "code": "planner_fallback"}
                 for j in range(execute):
                     if rec["ended_exec"][e, j]:
                         break
                     w.write_step(t, state=rec["s_exec"][e, j], action=rec["chunk"][e, j],
-                                 image=rec["frames"][e] if j == 0 else None, plan=plan if j == 0 else None)
+                                 image=rec["frames"][e] if j == 0 else None, plan=plan if j == 0 else None,
+                                 warning=warn if j == 0 else None)
                     t += 1
             labels = [{"text": TASK_NAMES[int(ALL_SPECS[j][0])] + f" {int(ALL_SPECS[j][1])}-{int(ALL_SPECS[j][2])}",
                        "success": bool(recs[-1]["success_all"][e, j])} for j in range(len(ALL_SPECS))]

@@ -318,15 +318,70 @@ def value_loss_fn(cfg: PipelineConfig):
 # --------------------------------------------------------------------------------------------------------------------
 # Stages
 # --------------------------------------------------------------------------------------------------------------------
+TRAIN_STATE = "train_state"  # <out>/<stage>/train_state/step_XXXXXX: full state for a mid-stage resume
+KEEP_TRAIN_STATES = 2
+
+
+@dataclasses.dataclass
+class Resume:
+    """Mid-stage checkpoints: the full training state (params, optimiser, step, key) every ``every`` steps in
+    ``dir``, the newest ``KEEP_TRAIN_STATES`` kept. A killed run restarts from the newest one; since every batch and
+    key is a function of the step, the resumed run is bit-identical on CPU to one that never stopped."""
+
+    dir: Path | None
+    every: int = 500
+
+    def _save_tree(self, tree, opt_state, step, cfg, log):
+        checkpoint.save(str(self.dir), step, jax.device_get(tree), cfg, opt_state=jax.device_get(opt_state),
+                        extra={"log": log})
+        for old in checkpoint.list_steps(str(self.dir))[:-KEEP_TRAIN_STATES]:
+            import shutil
+
+            shutil.rmtree(self.dir / checkpoint.step_dirname(old), ignore_errors=True)
+
+    def save(self, state, cfg, log):
+        if isinstance(state, jepa.JEPAState):
+            tree = {"params": state.params, "target": state.target}
+        else:
+            tree = state.params
+        self._save_tree(tree, state.opt_state, int(state.step), cfg, log)
+
+    def load(self, state, cfg):
+        """-> (state, log) from the newest mid-stage checkpoint, or (state, []) when there is none."""
+        if self.dir is None or checkpoint.latest_step(str(self.dir)) is None:
+            return state, []
+        jep = isinstance(state, jepa.JEPAState)
+        like = {"params": state.params, "target": state.target} if jep else state.params
+        tree, _, meta = checkpoint.load(str(self.dir), cfg_cls=type(cfg), expected_cfg=cfg, like=like)
+        opt = checkpoint.load_opt_state(str(self.dir), state.opt_state, step=meta["step"])
+        dev = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
+        step = jnp.asarray(meta["step"], jnp.int32)
+        if jep:
+            state = jepa.JEPAState(dev(tree["params"]), dev(tree["target"]), dev(opt), step, state.key)
+        else:
+            state = train.TrainState(dev(tree), dev(opt), step, state.key)
+        print(f"[jvf] resuming from {self.dir} at step {meta['step']}", flush=True)
+        return state, list(meta["extra"].get("log", []))
+
+    def clear(self):
+        if self.dir is not None and self.dir.exists():
+            import shutil
+
+            shutil.rmtree(self.dir, ignore_errors=True)
+
+
 def _loop(name: str, step_fn, state, batch, steps: int, *, log_every: int, progress: bool, log: list,
-          max_seconds: float | None = None):
-    """Run ``steps`` steps (fewer if ``max_seconds`` of wall time pass first; the metrics say how many ran)."""
+          max_seconds: float | None = None, resume: Resume | None = None, model_cfg=None):
+    """Run from state.step to ``steps`` (stopping early if ``max_seconds`` of wall time pass; the metrics say how
+    many ran), saving mid-stage checkpoints through ``resume``."""
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
-    bar = tqdm(range(steps), desc=name, disable=not progress, mininterval=2.0)
-    last = {}
-    done = 0
+    start = int(state.step)
+    bar = tqdm(range(start, steps), initial=start, total=steps, desc=name, disable=not progress, mininterval=2.0)
+    last = dict(log[-1]) if log else {}
+    last.pop("step", None)
+    done = start
     for i in bar:
         state, m = step_fn(state, batch)
         done = i + 1
@@ -337,6 +392,8 @@ def _loop(name: str, step_fn, state, batch, steps: int, *, log_every: int, progr
                 raise PipelineError(f"{name}: non-finite metrics at step {i + 1}: {last}")
             log.append({"step": i + 1, **last})
             bar.set_postfix(loss=f"{last.get('loss', float('nan')):.4f}")
+        if resume is not None and resume.dir is not None and (i + 1) % resume.every == 0 and i + 1 < steps:
+            resume.save(state, model_cfg, log)
         if out_of_time:
             print(f"[jvf] {name}: stopping after {done}/{steps} steps (time budget {max_seconds:.0f} s)", flush=True)
             break
@@ -344,7 +401,8 @@ def _loop(name: str, step_fn, state, batch, steps: int, *, log_every: int, progr
     return state, dict(last, steps_done=done), time.perf_counter() - t0
 
 
-def train_encoder(cfg: PipelineConfig, data: dict, key: Array, *, progress=True, log_every=100, max_seconds=None):
+def train_encoder(cfg: PipelineConfig, data: dict, key: Array, *, progress=True, log_every=100, max_seconds=None,
+                  resume: Resume | None = None):
     """-> (frozen encoder params (the EMA target), metrics, log). Frames are drawn uniformly from valid steps."""
     sc = cfg.encoder_train
     opt = train.make_optimizer(sc.optim())
@@ -359,32 +417,33 @@ def train_encoder(cfg: PipelineConfig, data: dict, key: Array, *, progress=True,
     def step_fn(st, d):
         return jstep(st, draw(d, jax.random.fold_in(key, st.step)))
 
-    log: list = []
+    state, log = resume.load(state, cfg.jepa) if resume else (state, [])
     print(f"[jvf] encoder: compiling the JEPA step ({sc.batch} frames/step)", flush=True)
     state, last, secs = _loop("encoder", step_fn, state, data, sc.steps, log_every=log_every, progress=progress,
-                              log=log, max_seconds=max_seconds)
+                              log=log, max_seconds=max_seconds, resume=resume, model_cfg=cfg.jepa)
     return state.target, dict(last, seconds=secs, steps=sc.steps), log
 
 
-def _train_with(name: str, cfg: PipelineConfig, sc: StageConfig, params, loss_fn, batch, key, *, progress,
-                log_every, labels_fn=None, max_seconds=None):
+def _train_with(name: str, model_cfg, sc: StageConfig, params, loss_fn, batch, key, *, progress,
+                log_every, labels_fn=None, max_seconds=None, resume: Resume | None = None):
     opt_cfg = sc.optim()
     tx = train.make_optimizer(opt_cfg)
     if labels_fn is not None:
         tx = labels_fn(tx)
     state = train.init_train_state(key, params, tx)
+    state, log = resume.load(state, model_cfg) if resume else (state, [])
     step = train.make_train_step(loss_fn, tx, schedule=train.make_schedule(opt_cfg))
     print(f"[jvf] {name}: compiling the train step (batch {sc.batch})", flush=True)
-    log: list = []
     state, last, secs = _loop(name, step, state, batch, sc.steps, log_every=log_every, progress=progress, log=log,
-                              max_seconds=max_seconds)
+                              max_seconds=max_seconds, resume=resume, model_cfg=model_cfg)
     return state.params, dict(last, seconds=secs, steps=sc.steps), log
 
 
-def train_world_model(cfg, data, enc_params, key, *, progress=True, log_every=100, max_seconds=None):
+def train_world_model(cfg, data, enc_params, key, *, progress=True, log_every=100, max_seconds=None, resume=None):
     params = jax.jit(wm.init, static_argnums=1)(key, cfg.wm)
-    return _train_with("world_model", cfg, cfg.wm_train, params, wm_loss_fn(cfg), {"data": data, "enc": enc_params},
-                       jax.random.fold_in(key, 1), progress=progress, log_every=log_every, max_seconds=max_seconds)
+    return _train_with("world_model", cfg.wm, cfg.wm_train, params, wm_loss_fn(cfg), {"data": data, "enc": enc_params},
+                       jax.random.fold_in(key, 1), progress=progress, log_every=log_every, max_seconds=max_seconds,
+                       resume=resume)
 
 
 def fit_prior_normalizer(cfg: PipelineConfig, data: dict) -> dict:
@@ -396,19 +455,21 @@ def fit_prior_normalizer(cfg: PipelineConfig, data: dict) -> dict:
     return flow_mod.fit_normalizer(jnp.asarray(u), jnp.asarray(s))
 
 
-def train_prior(cfg, data, enc_params, key, *, progress=True, log_every=100, max_seconds=None):
+def train_prior(cfg, data, enc_params, key, *, progress=True, log_every=100, max_seconds=None, resume=None):
     params = flow_mod.set_normalizer(jax.jit(flow_mod.init, static_argnums=1)(key, cfg.flow),
                                      fit_prior_normalizer(cfg, data))
-    return _train_with("prior", cfg, cfg.prior_train, params, prior_loss_fn(cfg), {"data": data, "enc": enc_params},
-                       jax.random.fold_in(key, 1), progress=progress, log_every=log_every,
-                       labels_fn=flow_mod.freeze_norm, max_seconds=max_seconds)
+    return _train_with("prior", cfg.flow, cfg.prior_train, params, prior_loss_fn(cfg),
+                       {"data": data, "enc": enc_params}, jax.random.fold_in(key, 1), progress=progress,
+                       log_every=log_every, labels_fn=flow_mod.freeze_norm, max_seconds=max_seconds, resume=resume)
 
 
-def train_value(cfg, data, enc_params, wm_params, key, *, progress=True, log_every=100, max_seconds=None):
+def train_value(cfg, data, enc_params, wm_params, key, *, progress=True, log_every=100, max_seconds=None,
+                resume=None):
     params = jax.jit(value_mod.init, static_argnums=1)(key, cfg.value)
     batch = {"data": data, "enc": enc_params, "wm": wm_params}
-    return _train_with("value", cfg, cfg.value_train, params, value_loss_fn(cfg), batch, jax.random.fold_in(key, 1),
-                       progress=progress, log_every=log_every, max_seconds=max_seconds)
+    return _train_with("value", cfg.value, cfg.value_train, params, value_loss_fn(cfg), batch,
+                       jax.random.fold_in(key, 1), progress=progress, log_every=log_every, max_seconds=max_seconds,
+                       resume=resume)
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -457,7 +518,7 @@ def _write_manifest(out: Path, manifest: dict) -> None:
 
 def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: PipelineConfig, *,
         stages=STAGES, text_table: str | None = None, progress: bool = True, command: str | None = None,
-        budgets: dict | None = None) -> dict:
+        budgets: dict | None = None, ckpt_every: int = 500) -> dict:
     """Run the requested stages in order (skipping finished ones) and return the manifest."""
     from jvf import data as data_mod
 
@@ -506,7 +567,8 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
     for i, stage in enumerate(STAGES):
         if stage in stages and not stage_done(out, stage):
             k = jax.random.fold_in(key, i)
-            kw = {"progress": progress, "max_seconds": (budgets or {}).get(stage)}
+            resume = Resume(out / stage / TRAIN_STATE, ckpt_every)
+            kw = {"progress": progress, "max_seconds": (budgets or {}).get(stage), "resume": resume}
             if stage == "encoder":
                 params, metrics, log = train_encoder(cfg, data, k, **kw)
             elif stage == "world_model":
@@ -518,6 +580,7 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
             checkpoint.save(str(out / stage), metrics["steps_done"], jax.device_get(params), STAGE_CFG[stage][1](cfg),
                             metrics=metrics)
             checkpoint.atomic_write(str(out / stage / "train_log.json"), json.dumps(log, indent=1).encode())
+            resume.clear()  # the final checkpoint is written; the optimiser state is not shipped
             manifest["stages"][stage] = {
                 "metrics": metrics, "git_revision": _git_revision(), "command": command or " ".join(sys.argv),
                 "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
@@ -545,6 +608,7 @@ def main(argv=None) -> int:
     for st in ("encoder", "wm", "prior", "value"):
         ap.add_argument(f"--{st}-steps", type=int, default=None)
     ap.add_argument("--budget", default="", help="per-stage wall-time caps in s, e.g. encoder=40,world_model=90")
+    ap.add_argument("--ckpt-every", type=int, default=500, help="mid-stage checkpoint period (steps)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     try:
@@ -556,6 +620,7 @@ def main(argv=None) -> int:
         except ValueError:
             raise PipelineError(f"--budget must look like encoder=40,world_model=90, got {args.budget!r}") from None
         run(args.env, args.data, args.out, cfg, stages=stages, text_table=args.text_table, budgets=budgets,
+            ckpt_every=args.ckpt_every,
             progress=not args.no_progress, command="python -m jvf.pipeline " + " ".join(argv or sys.argv[1:]))
     except (PipelineError, checkpoint.CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
