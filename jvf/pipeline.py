@@ -120,15 +120,15 @@ CONFIGS: dict[str, PipelineConfig] = {
         window=4),
     # A 2-core CPU, about 5-15 minutes per stage; 64x64 frames, 8x8 patch grid, narrower and shallower models.
     "small": _derive(
-        "small", enc.EncoderConfig(image_size=64, patch=8, width=64, depth=2, heads=4),
-        jepa_kw=dict(pred_width=64, pred_depth=1, pred_heads=4),
+        "small", enc.EncoderConfig(image_size=64, patch=16, width=64, depth=2, heads=4),  # 4x4 tokens of 16 px
+        jepa_kw=dict(pred_width=64, pred_depth=1, pred_heads=4, block_size=(2, 2)),
         wm_kw=dict(width=96, depth=3, heads=4, max_steps=16, rollout_steps=3),
         flow_kw=dict(H=10, width=64, depth=2, heads=4),
         value_kw=dict(width=64, heads=4, num_queries=2, head_hidden=128, action_embed=16, ensemble_size=3),
-        stages=dict(encoder_train=StageConfig(800, 64, lr=1e-3, warmup=50),
-                    wm_train=StageConfig(800, 16, lr=6e-4, warmup=50),
-                    prior_train=StageConfig(1500, 64, lr=5e-4, warmup=50),
-                    value_train=StageConfig(800, 64, lr=5e-4, warmup=50)),
+        stages=dict(encoder_train=StageConfig(1500, 64, lr=1e-3, warmup=50),
+                    wm_train=StageConfig(1000, 16, lr=6e-4, warmup=50),
+                    prior_train=StageConfig(2000, 64, lr=5e-4, warmup=50),
+                    value_train=StageConfig(1000, 32, lr=5e-4, warmup=50)),
         window=10),
     # One GPU, minutes per stage; 64x64 frames, 8x8 patch grid.
     "default": _derive(
@@ -276,15 +276,16 @@ def value_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: Arr
     j = jnp.where(take, own, j)
     y = data["success"][ep, t, j].astype(jnp.float32)
     c = data["text"][ep, j]  # [B, 384]
-    z_real = encode_frames(enc_params, cfg.encoder, data["images"][ep, t])  # [B, N, D]
-    if wm_params is not None and cfg.imagined_fraction > 0:
-        tt = start[:, None] + jnp.arange(H)[None]
-        z0 = encode_frames(enc_params, cfg.encoder, data["images"][ep, start])
-        z_im = _imagine(wm_params, cfg.wm, z0, data["states"][ep, start], data["actions"][ep[:, None], tt], k)
-        im = jax.random.uniform(k_im, (batch,)) < cfg.imagined_fraction
-        z = jnp.where(im[:, None, None], z_im.astype(z_real.dtype), z_real)
-    else:
-        z = z_real
+    # The first B - n_im examples see real latents, the last n_im latents the world model imagines from t - k.
+    n_im = int(round(batch * cfg.imagined_fraction)) if wm_params is not None else 0
+    n_re = batch - n_im
+    z = encode_frames(enc_params, cfg.encoder, data["images"][ep[:n_re], t[:n_re]])  # [B - n_im, N, D]
+    if n_im:
+        e_i, s_i = ep[n_re:], start[n_re:]
+        tt = s_i[:, None] + jnp.arange(H)[None]
+        z0 = encode_frames(enc_params, cfg.encoder, data["images"][e_i, s_i])
+        z_im = _imagine(wm_params, cfg.wm, z0, data["states"][e_i, s_i], data["actions"][e_i[:, None], tt], k[n_re:])
+        z = jnp.concatenate([z, z_im.astype(z.dtype)], 0)  # [B, N, D]
     out = {"bce": {"z": z, "c": c, "y": y}}
     # Ranking pairs: later vs earlier step of a successful episode before its first success, own instruction.
     fsa = data["first_success"]
