@@ -57,7 +57,7 @@ train-all: $(DATA_DIR)/manifest.json
 	$(TRAIN) --stages encoder,world_model,prior,value
 
 eval-offline: $(STAMP)
-	$(PYTHON) -m jvf.evaluate --ckpt $(CKPT_DIR) --data $(DATA_DIR) --out experiments/results/offline_$(ENV).json
+	$(PYTHON) -m jvf.evaluate --ckpt $(CKPT_DIR) --data $(DATA_DIR) --out experiments/results/offline_$(ENV).json --update-manifest
 
 eval-closed-loop: $(STAMP)
 	$(PYTHON) -m experiments.closed_loop --ckpt $(CKPT_DIR) --env $(ENV) --episodes 100 \

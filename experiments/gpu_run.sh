@@ -24,7 +24,8 @@ pack
 step closed_loop "${CL_S:-110}" python3 -m experiments.closed_loop --ckpt "$C" --env "$ENV" --planners select,guided \
   --episodes 100 --batch 25 --text-table "$T" --out "$OUT/closed_loop_$ENV.json"
 step evaluate "${EVAL_S:-45}" python3 -m jvf.evaluate --ckpt "$C" --data "$D" --text-table "$T" \
-  --out "$OUT/offline_$ENV.json"
+  --out "$OUT/offline_$ENV.json" --update-manifest
+pack
 step bench "${BENCH_S:-45}" python3 -m experiments.bench_models --ckpt "$C" --iters 5 --out "$OUT/bench_models_gpu.json"
 tar -cf "$OUT/logs.tar" -C "$OUT" $(cd "$OUT" && ls *.log mcap 2>/dev/null) && rm -rf "$OUT"/*.log "$OUT/mcap"
 ls -la "$OUT"

@@ -309,13 +309,22 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--text-table", default=None)
     ap.add_argument("--what", default="wm,probe,value,prior")
+    ap.add_argument("--update-manifest", action="store_true",
+                    help="also record the metrics under 'evaluation' in the checkpoint's manifest.json")
     args = ap.parse_args(argv)
     try:
         res = evaluate(args.ckpt, args.data, text_table=args.text_table, what=tuple(args.what.split(",")))
     except (pipeline.PipelineError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    write_json(args.out, {"provenance": provenance(), **res})
+    prov = provenance()
+    write_json(args.out, {"provenance": prov, **res})
+    if args.update_manifest:
+        path = pipeline.Path(args.ckpt)
+        man = pipeline._read_manifest(path)
+        man["evaluation"] = {"provenance": prov, "results_file": args.out,
+                             **{k: v for k, v in res.items() if k not in ("ckpt", "data")}}
+        pipeline._write_manifest(path, man)
     print(json.dumps(res, indent=1, default=float)[:4000])
     return 0
 

@@ -559,6 +559,7 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
     manifest.update(
         format="jvf.pipeline/1", env=env, config=cfg.name, configs=checkpoint.config_to_json(cfg),
         data_dir=str(data_dir), data_digest=data_digest, data_config=ds.config, data_counts=ds.manifest.get("counts"),
+        data_command=ds.manifest.get("command"), data_git_revision=ds.manifest.get("git_revision"),
         train_episodes=[int(train_eps[0]), int(train_eps[-1]) + 1],
         heldout_episodes=[int(held_eps[0]), int(held_eps[-1]) + 1] if len(held_eps) else [],
         backend=jax.default_backend(), device=getattr(jax.devices()[0], "device_kind", str(jax.devices()[0])))
