@@ -14,14 +14,15 @@ from jvf import logs, mpc
 def runner(tiny_run):
     _, ckpt, _, _ = tiny_run
     agent = mpc.load_agent(ckpt, "select", K=4)
-    env = envs.make("drawer", episode_steps=3)  # short episodes: ends inside the second MPC iteration of 2 actions
-    print("\n[jvf tests] compiling the MPC program (render + encode + plan + 2 env steps)...", flush=True)
-    return mpc.Runner(env, agent, mpc.MPCConfig(execute=2, image_size=agent.encoder.cfg.image_size))
+    env = envs.make("drawer", episode_steps=6)  # short episodes: ends inside the second MPC iteration of 4 actions
+    print("\n[jvf tests] compiling the MPC program (render + encode + plan + 4 env steps)...", flush=True)
+    # One episode, K=4, 4 actions per plan: the same program as the plan-CLI test, so the compilation cache serves both.
+    return mpc.Runner(env, agent, mpc.MPCConfig(execute=4, image_size=agent.encoder.cfg.image_size))
 
 
 @pytest.fixture(scope="module")
 def result(runner):
-    return runner.run(jax.random.key(3), 2, max_replans=3, text_embed=lambda t: _unit(len(t)))
+    return runner.run(jax.random.key(3), 1, max_replans=3, text_embed=lambda t: _unit(len(t)))
 
 
 def _unit(n):
@@ -35,7 +36,7 @@ def test_one_program_for_all_steps(runner, result):
 
 
 def test_deterministic(runner, result):
-    again = runner.run(jax.random.key(3), 2, max_replans=3, text_embed=lambda t: _unit(len(t)))
+    again = runner.run(jax.random.key(3), 1, max_replans=3, text_embed=lambda t: _unit(len(t)))
     for a, b in zip(result["records"], again["records"]):
         for k in ("chunk", "scores", "s", "frames"):
             np.testing.assert_array_equal(a[k], b[k])
@@ -45,37 +46,37 @@ def test_deterministic(runner, result):
 def test_finished_episodes_are_frozen(result):
     r0, r1 = result["records"]
     assert not r0["done"].any() and r1["done"].all()
-    assert not r1["ended_exec"][:, 0].any() and r1["ended_exec"][:, 1].all()  # the 4th action never ran
-    np.testing.assert_array_equal(r1["s_exec"][:, 1], result["final_state_s"])
-    assert (result["steps"] == 3).all()
-    assert result["texts"][0] != "" and len(result["texts"]) == 2
+    assert not r1["ended_exec"][:, :2].any() and r1["ended_exec"][:, 2:].all()  # actions 7 and 8 never ran
+    np.testing.assert_array_equal(r1["s_exec"][:, 2], result["final_state_s"])
+    assert (result["steps"] == 6).all()
+    assert result["texts"][0] != "" and len(result["texts"]) == 1
 
 
 def test_chunk_shapes_and_finite(result):
     for rec in result["records"]:
-        assert rec["chunk"].shape == (2, 4, 7) and np.isfinite(rec["chunk"]).all()
-        assert rec["scores"].shape == (2, 4)
+        assert rec["chunk"].shape == (1, 4, 7) and np.isfinite(rec["chunk"]).all()
+        assert rec["scores"].shape == (1, 4)
 
 
 def test_spec_override_decides_success(runner):
     from envs.tasks import ALL_SPECS
 
-    res = runner.run(jax.random.key(3), 2, max_replans=1, text_embed=lambda t: _unit(len(t)),
-                     specs=np.stack([ALL_SPECS[5], ALL_SPECS[9]]))
-    np.testing.assert_array_equal(res["specs"], np.stack([ALL_SPECS[5], ALL_SPECS[9]]))
+    res = runner.run(jax.random.key(3), 1, max_replans=1, text_embed=lambda t: _unit(len(t)),
+                     specs=ALL_SPECS[9][None])
+    np.testing.assert_array_equal(res["specs"], ALL_SPECS[9][None])
 
 
 def test_planning_log_round_trip(result, tmp_path):
-    paths = mpc.write_episode_logs(result, tmp_path, env_name="drawer", split="train", planner="select", execute=2,
+    paths = mpc.write_episode_logs(result, tmp_path, env_name="drawer", split="train", planner="select", execute=4,
                                    image_size=16)
-    assert len(paths) == 2
+    assert len(paths) == 1
     ep = logs.read_log(paths[0])
     assert ep.error is None and logs.validate_schemas(ep) == []
-    assert ep.num_steps == 4  # 3 executed actions + the final state
+    assert ep.num_steps == 7  # 6 executed actions + the final state
     r0, r1 = result["records"]
-    np.testing.assert_allclose(ep.actions(), np.concatenate([r0["chunk"][0, :2], r1["chunk"][0, :1]]), rtol=1e-6)
+    np.testing.assert_allclose(ep.actions(), np.concatenate([r0["chunk"][0, :4], r1["chunk"][0, :2]]), rtol=1e-6)
     assert ep.info["reset_key"] == [int(x) for x in result["reset_keys"][0]]
     assert bool(ep.success) == bool(result["success"][0])
     with pytest.raises(FileExistsError):  # never overwrites without force
-        mpc.write_episode_logs(result, tmp_path, env_name="drawer", split="train", planner="select", execute=2,
+        mpc.write_episode_logs(result, tmp_path, env_name="drawer", split="train", planner="select", execute=4,
                                image_size=16)
