@@ -565,6 +565,7 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
         backend=jax.default_backend(), device=getattr(jax.devices()[0], "device_kind", str(jax.devices()[0])))
     manifest.setdefault("stages", {})
     key = jax.random.key(cfg.seed)
+    revision = _git_revision()  # the code that runs is the code at start, whatever is committed meanwhile
     enc_params = wm_params = None
     for i, stage in enumerate(STAGES):
         if stage in stages and not stage_done(out, stage):
@@ -584,7 +585,7 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
             checkpoint.atomic_write(str(out / stage / "train_log.json"), json.dumps(log, indent=1).encode())
             resume.clear()  # the final checkpoint is written; the optimiser state is not shipped
             manifest["stages"][stage] = {
-                "metrics": metrics, "git_revision": _git_revision(), "command": command or " ".join(sys.argv),
+                "metrics": metrics, "git_revision": revision, "command": command or " ".join(sys.argv),
                 "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
             _write_manifest(out, manifest)
             print(f"[jvf] {stage}: done in {metrics['seconds']:.1f} s, final "
