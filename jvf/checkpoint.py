@@ -33,7 +33,8 @@ import jax
 import numpy as np
 import safetensors.numpy
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: meta.json carries "meta_sha256", a checksum of the rest of itself
+READABLE_VERSIONS = (1, 2)
 PARAMS_FILE = "params.safetensors"
 OPT_FILE = "opt_state.safetensors"
 META_FILE = "meta.json"
@@ -335,6 +336,7 @@ def save(ckpt_dir: str, step: int, params, cfg, *, opt_state=None, extra: dict |
         meta["files"] = {f: {"bytes": len(b), "sha256": hashlib.sha256(b).hexdigest()} for f, b in files.items()}
         for fname, data in files.items():
             _write_file(os.path.join(tmp, fname), data)
+        meta["meta_sha256"] = _meta_digest(meta)
         _write_file(os.path.join(tmp, META_FILE), json.dumps(meta, indent=1, sort_keys=True).encode())
         _fsync_dir(tmp)
         if os.path.exists(final):  # re-saving a step: move the old one aside, then swap
@@ -368,8 +370,12 @@ def latest_step(ckpt_dir: str) -> int | None:
     """The step ``latest`` points to; if there is no pointer, the highest complete step; None if there is none."""
     ptr = os.path.join(ckpt_dir, LATEST)
     if os.path.isfile(ptr):
-        with open(ptr) as f:
-            text = f.read().strip()
+        with open(ptr, "rb") as f:
+            raw = f.read()
+        try:
+            text = raw.decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise CheckpointError(f"{ptr}: malformed pointer {raw[:40]!r}") from None
         m = _STEP_RE.match(text)
         if not m:
             raise CheckpointError(f"{ptr}: malformed pointer {text!r}")
@@ -399,13 +405,22 @@ def read_meta(ckpt_dir: str, step: int | None = None) -> dict:
         raise CheckpointError(f"{path} missing") from e
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{path}: unreadable JSON ({e})") from e
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: format_version {meta.get('format_version')!r}, expected {FORMAT_VERSION}")
+    if not isinstance(meta, dict) or meta.get("format_version") not in READABLE_VERSIONS:
+        got = meta.get("format_version") if isinstance(meta, dict) else type(meta).__name__
+        raise CheckpointError(f"{path}: format_version {got!r}, expected one of {READABLE_VERSIONS}")
+    if meta["format_version"] >= 2 and meta.get("meta_sha256") != _meta_digest(meta):
+        raise CheckpointError(f"{path}: field 'meta_sha256' does not match the file's content (corrupt or edited)")
     for key in ("step", "config", "params_structure", "tensors", "files"):
         if key not in meta:
             raise CheckpointError(f"{path}: field {key!r} missing")
     meta["_dir"] = d
     return meta
+
+
+def _meta_digest(meta: dict) -> str:
+    """SHA-256 of the canonical JSON of meta without its own checksum (and without the reader's '_dir')."""
+    body = {k: v for k, v in meta.items() if k not in ("meta_sha256", "_dir")}
+    return hashlib.sha256(json.dumps(body, indent=1, sort_keys=True).encode()).hexdigest()
 
 
 def _read_checked(meta: dict, fname: str) -> bytes:
@@ -425,6 +440,23 @@ def _read_checked(meta: dict, fname: str) -> bytes:
     return data
 
 
+def _guard(fn):
+    """Malformed metadata (a version-1 meta.json with a renamed or retyped field) -> CheckpointError, not KeyError."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapped(ckpt_dir, *args, **kwargs):
+        try:
+            return fn(ckpt_dir, *args, **kwargs)
+        except CheckpointError:
+            raise
+        except (KeyError, TypeError, IndexError, AttributeError, ValueError) as e:
+            raise CheckpointError(f"{ckpt_dir}: malformed checkpoint metadata ({type(e).__name__}: {e})") from e
+
+    return wrapped
+
+
+@_guard
 def load(ckpt_dir: str, *, cfg_cls, expected_cfg=None, step: int | None = None, like=None):
     """Load params from ckpt_dir (``latest`` unless step is given) -> (params, cfg, meta).
 
@@ -461,6 +493,7 @@ def _structure_names(structure, prefix: str = "") -> list[str]:
     return [prefix]
 
 
+@_guard
 def load_opt_state(ckpt_dir: str, like, *, step: int | None = None):
     """Load the optimizer state saved with ``save(..., opt_state=...)`` into the structure of ``like``."""
     meta = read_meta(ckpt_dir, step)

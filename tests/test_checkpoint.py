@@ -181,8 +181,35 @@ def test_tensor_missing_from_file_raises(tmp_path):
     meta_path = os.path.join(path, "meta.json")
     meta = json.load(open(meta_path))
     meta["params_structure"]["embed"]["gone"] = None  # the stored structure names a tensor the file lacks
+    meta["meta_sha256"] = ck._meta_digest(meta)  # a consistent (re-checksummed) but wrong meta
     json.dump(meta, open(meta_path, "w"))
     with pytest.raises(ck.CheckpointError, match="embed.gone"):
+        ck.load(d, cfg_cls=Cfg)
+
+
+def test_edited_meta_fails_its_own_checksum(tmp_path):
+    d = str(tmp_path)
+    path = ck.save(d, 3, _params(), Cfg(width=8))
+    meta_path = os.path.join(path, "meta.json")
+    meta = json.load(open(meta_path))
+    meta["config"]["fields"]["width"] = 9  # would load a config that does not match the weights
+    json.dump(meta, open(meta_path, "w"))
+    with pytest.raises(ck.CheckpointError, match="meta_sha256"):
+        ck.load(d, cfg_cls=Cfg)
+
+
+def test_version_1_meta_still_loads_and_malformed_fields_are_named(tmp_path):
+    d = str(tmp_path)
+    path = ck.save(d, 3, _params(), Cfg())
+    meta_path = os.path.join(path, "meta.json")
+    meta = json.load(open(meta_path))
+    meta.pop("meta_sha256")
+    meta["format_version"] = 1
+    json.dump(meta, open(meta_path, "w"))
+    params, _, _ = ck.load(d, cfg_cls=Cfg)
+    meta["files"]["params.safetensors"]["sha2x6"] = meta["files"]["params.safetensors"].pop("sha256")
+    json.dump(meta, open(meta_path, "w"))
+    with pytest.raises(ck.CheckpointError, match="malformed checkpoint metadata"):
         ck.load(d, cfg_cls=Cfg)
 
 
