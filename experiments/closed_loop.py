@@ -61,8 +61,8 @@ def main(argv=None) -> int:
         done = 0
         while done < args.episodes:
             n = min(args.batch, args.episodes - done)
-            print(f"[jvf] {planner}: episodes {done}..{done + n - 1} (first batch compiles the MPC program)",
-                  flush=True)
+            note = " (this batch compiles the MPC program)" if done == 0 else ""
+            print(f"[jvf] {planner}: episodes {done}..{done + n - 1}{note}", flush=True)
             res = runner.run(jax.random.fold_in(jax.random.key(args.seed), done), n,
                              language_split=args.language_split, text_embed=embed)
             succ.extend(res["success"].tolist())
