@@ -30,6 +30,7 @@ import datetime
 import hashlib
 import json
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -167,11 +168,13 @@ def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]],
     """
     rows = {k: [] for k in ("images", "states", "actions", "success", "objects")}
     texts: list[list[str]] = []
+    instruction = []
     for g in episodes:
         ep = ds.episode(int(g))
         for k in rows:
             rows[k].append(np.asarray(ep[k]))
         texts.append(list(ep["scene_instructions"]))
+        instruction.append(int(ep["instruction"]))
     flat = [t for row in texts for t in row]
     uniq = list(dict.fromkeys(flat))
     table = dict(zip(uniq, text_embed(uniq)))
@@ -180,7 +183,7 @@ def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]],
     out["success"] = out["success"].astype(jnp.bool_)
     out.update(valid=jnp.asarray(ds.valid_steps[episodes], jnp.int32),
                first_success=jnp.asarray(ds.first_success[episodes], jnp.int32),
-               instruction=jnp.asarray(np.asarray([ds.episode(int(g))["instruction"] for g in episodes]), jnp.int32),
+               instruction=jnp.asarray(np.asarray(instruction), jnp.int32),
                text=jnp.asarray(text))
     return out
 
@@ -336,8 +339,6 @@ class Resume:
         checkpoint.save(str(self.dir), step, jax.device_get(tree), cfg, opt_state=jax.device_get(opt_state),
                         extra={"log": log})
         for old in checkpoint.list_steps(str(self.dir))[:-KEEP_TRAIN_STATES]:
-            import shutil
-
             shutil.rmtree(self.dir / checkpoint.step_dirname(old), ignore_errors=True)
 
     def save(self, state, cfg, log):
@@ -366,8 +367,6 @@ class Resume:
 
     def clear(self):
         if self.dir is not None and self.dir.exists():
-            import shutil
-
             shutil.rmtree(self.dir, ignore_errors=True)
 
 
