@@ -11,7 +11,7 @@ export JAX_COMPILATION_CACHE_DIR ?= $(HOME)/.cache/jvf/jax
 export PYTHONUNBUFFERED := 1
 
 .PHONY: install test demo bench bench-env bench-data bench-wm bench-prior bench-plan data expert-eval env-grid clean \
-	train-world-model train-prior train-value train-all eval-offline eval-closed-loop text-table
+	train-world-model train-prior train-value train-all eval-offline eval-closed-loop text-table soak
 
 $(STAMP): pyproject.toml
 	@echo "[jvf] installing into $(VENV) (first run only)"
@@ -71,6 +71,16 @@ bench-prior: $(STAMP)
 
 bench-plan: $(STAMP)
 	$(PYTHON) -m experiments.bench_models --what plan --out experiments/results/bench_plan_$$($(PYTHON) -c 'import jax; print(jax.default_backend())').json
+
+# 2,000 MPC steps on the CPU with tiny models (issue #8's soak): RSS, recompilations, log completeness.
+SOAK_CKPT ?= /tmp/jvf-soak-ckpt
+soak: $(STAMP)
+	test -f $(SOAK_CKPT)/data/manifest.json || $(PYTHON) -m jvf.data generate --env drawer --episodes 4 \
+		--shard-episodes 2 --batch 2 --steps 5 --image-size 16 --seed 3 --source mix --out $(SOAK_CKPT)/data
+	test -f $(SOAK_CKPT)/drawer/manifest.json || $(PYTHON) -m jvf.pipeline --env drawer --data $(SOAK_CKPT)/data \
+		--out $(SOAK_CKPT)/drawer --config tiny --no-progress
+	$(PYTHON) -m experiments.soak --ckpt $(SOAK_CKPT)/drawer --steps 2000 --K 4 --execute 4 --episode-steps 6 \
+		--out experiments/results/soak_cpu.json
 
 text-table: $(STAMP)
 	$(PYTHON) -m jvf.language table .jvf_text/minilm_table.npz

@@ -87,4 +87,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    import jvf
+
+    jvf.enable_compilation_cache()
     raise SystemExit(main())

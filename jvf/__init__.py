@@ -6,3 +6,19 @@ proposes action chunks; model-predictive control executes the best chunk and re-
 """
 
 __version__ = "0.1.0"
+
+
+def enable_compilation_cache(path: str | None = None) -> str:
+    """Turn on JAX's persistent compilation cache for a CLI run -> the cache directory.
+
+    Compiling the MJX and model programs takes minutes on a CPU; the cache makes every later run with the same shapes
+    start in seconds. The directory is ``path``, else ``$JAX_COMPILATION_CACHE_DIR``, else ``~/.cache/jvf/jax``.
+    """
+    import os
+
+    import jax
+
+    path = path or os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.expanduser("~/.cache/jvf/jax")
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path

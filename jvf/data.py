@@ -634,6 +634,10 @@ def generate(cfg: GenerateConfig, out: str | os.PathLike, *, force: bool = False
             bar.update(n)
             bar.set_postfix(ep_s=f"{made / dt:.2f}", frames_s=f"{made * (cfg.num_steps + 1) / dt:.1f}")
 
+    if todo:
+        print(f"[jvf] data: compiling the generation program (batch {cfg.batch}, {cfg.num_steps} steps, "
+              f"{cfg.image_size} px; minutes on a CPU the first time, then cached) and writing {len(todo)} shard(s)",
+              file=sys.stderr, flush=True)
     try:
         for i in todo:
             arrays = _simulate_shard(env, cfg, i, on_batch)
@@ -968,4 +972,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    import jvf
+
+    jvf.enable_compilation_cache()
     raise SystemExit(main())

@@ -193,4 +193,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    import jvf
+
+    jvf.enable_compilation_cache()
     sys.exit(main())

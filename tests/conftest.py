@@ -58,3 +58,17 @@ def tiny_run(tmp_path_factory):
     cfg = pipeline.get_config("tiny")
     manifest = pipeline.run("drawer", ds, out, cfg, progress=False, command="test")
     return ds, out, cfg, manifest
+
+
+@pytest.fixture(scope="session")
+def tiny_runner(tiny_run):
+    """The closed-loop runner on the tiny checkpoints: drawer episodes of 6 env steps, K=4 select, 4 actions per plan.
+    One episode, K=4, 4 actions per plan is also the plan-CLI test's program, so the compilation cache serves both."""
+    import envs
+    from jvf import mpc
+
+    _, ckpt, _, _ = tiny_run
+    agent = mpc.load_agent(ckpt, "select", K=4)
+    env = envs.make("drawer", episode_steps=6)  # short episodes: ends inside the second MPC iteration of 4 actions
+    print("\n[jvf tests] compiling the MPC program (render + encode + plan + 4 env steps)...", flush=True)
+    return mpc.Runner(env, agent, mpc.MPCConfig(execute=4, image_size=agent.encoder.cfg.image_size))

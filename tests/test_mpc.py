@@ -6,18 +6,12 @@ import jax
 import numpy as np
 import pytest
 
-import envs
 from jvf import logs, mpc
 
 
 @pytest.fixture(scope="module")
-def runner(tiny_run):
-    _, ckpt, _, _ = tiny_run
-    agent = mpc.load_agent(ckpt, "select", K=4)
-    env = envs.make("drawer", episode_steps=6)  # short episodes: ends inside the second MPC iteration of 4 actions
-    print("\n[jvf tests] compiling the MPC program (render + encode + plan + 4 env steps)...", flush=True)
-    # One episode, K=4, 4 actions per plan: the same program as the plan-CLI test, so the compilation cache serves both.
-    return mpc.Runner(env, agent, mpc.MPCConfig(execute=4, image_size=agent.encoder.cfg.image_size))
+def runner(tiny_runner):
+    return tiny_runner
 
 
 @pytest.fixture(scope="module")
