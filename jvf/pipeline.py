@@ -11,9 +11,14 @@ skipped, so a killed run resumes at the first unfinished stage):
   world_model  the action-conditioned predictor on windows of frozen latents (``jvf.world_model``), teacher forcing
                plus rollout loss.
   prior        the task-agnostic flow-matching chunk prior (``jvf.flow``) on (z_t, s_t, u_t..t+H-1) chunks.
-  value        the language-conditioned value ensemble (``jvf.value``): success BCE over all 16 scene instructions
-               plus the V ranking loss (later beats earlier along successes), on real latents and, for a share of
-               each batch, on latents imagined by the trained world model (what planners score).
+  value        the language-conditioned value ensemble (``jvf.value``), on real latents and, for a share of each
+               batch, on latents imagined by the trained world model (what planners score). The objective is
+               ``PipelineConfig.value_objective`` (``--value-objective``; see ``value_loss_fn``):
+                 bce_rank  (default) success BCE over all 16 scene instructions + rank_weight x the V ranking loss
+                           (later beats earlier along successes);
+                 bce       the success BCE alone (seed 4.1);
+                 rank      preference ranking alone, pairs from the success signal (seed 4.2);
+                 td        r by success BCE, V and Q bootstrapped through world-model rollouts (seed 4.3).
 
 The whole dataset lives on the accelerator (uint8 frames), batches are drawn inside the jitted step, and the frozen
 encoder runs inside the step, so a training step never waits on the host. Episodes are split by index: the last
@@ -52,6 +57,10 @@ from jvf import world_model as wm
 Array = jax.Array
 STAGES = ("encoder", "world_model", "prior", "value")
 MANIFEST = "manifest.json"
+VALUE_OBJECTIVES = ("bce_rank", "bce", "rank", "td")
+# PipelineConfig fields added after checkpoints were shipped, with the value that a manifest written before the field
+# existed implies (what the code did then). The manifest's config check reads a missing field as this value.
+FIELDS_ADDED_LATER = {"value_objective": "bce_rank"}
 
 
 class PipelineError(ValueError):
@@ -88,9 +97,15 @@ class PipelineConfig:
     window: int = 8  # T transitions per world-model training window
     positive_fraction: float = 0.3  # share of value-BCE examples drawn from (state, instruction) successes
     imagined_fraction: float = 0.5  # share of value examples whose latent the world model imagines
-    rank_weight: float = 0.5  # V ranking loss weight in the value objective
+    rank_weight: float = 0.5  # V ranking loss weight in the "bce_rank" value objective
+    value_objective: str = "bce_rank"  # one of VALUE_OBJECTIVES; see value_loss_fn
     heldout_fraction: float = 0.1
     seed: int = 0
+
+    def __post_init__(self):
+        if self.value_objective not in VALUE_OBJECTIVES:
+            raise PipelineError(f"unknown value objective {self.value_objective!r}; choose one of "
+                                f"{', '.join(VALUE_OBJECTIVES)}")
 
     @property
     def encoder(self) -> enc.EncoderConfig:
@@ -256,6 +271,30 @@ def _imagine(wm_params, wcfg: wm.WorldModelConfig, z0: Array, s0: Array, u: Arra
     return jnp.take_along_axis(z_hat, (k - 1)[:, None, None, None], axis=1)[:, 0]
 
 
+def _progress_indices(data: dict, k_pair: Array, k_pe: Array, n: int) -> tuple[Array, Array, Array, Array]:
+    """Later vs earlier step t_lo < t_hi <= first_success of a successful episode (drawn in proportion to its
+    first-success step). -> (episode [n], t_hi [n], t_lo [n], w [] = 0 when no episode succeeds)."""
+    fsa = data["first_success"]
+    w = jnp.where(fsa >= 1, fsa, 0).astype(jnp.float32)
+    pe = jax.random.choice(k_pair, fsa.shape[0], (n,), p=w / jnp.maximum(w.sum(), 1.0))
+    u2 = jax.random.uniform(k_pe, (n, 2))
+    f = fsa[pe].astype(jnp.float32)
+    a_ = jnp.floor(u2[:, 0] * (f + 1)).astype(jnp.int32)
+    b_ = jnp.floor(u2[:, 1] * (f + 1)).astype(jnp.int32)
+    lo, hi = jnp.minimum(a_, b_), jnp.maximum(a_, b_)
+    hi = jnp.where(hi == lo, jnp.minimum(lo + 1, fsa[pe]), hi)
+    lo = jnp.where(hi == lo, jnp.maximum(hi - 1, 0), lo)
+    return pe, hi, lo, (w.sum() > 0).astype(jnp.float32)
+
+
+def _progress_pairs(enc_params, cfg: PipelineConfig, data: dict, k_pair: Array, k_pe: Array, n: int) -> dict:
+    """``_progress_indices``' pairs under the episode's own instruction, on real latents.
+    -> {"z_pos", "z_neg" [n, N, D], "c" [n, 384], "w" []}."""
+    pe, hi, lo, w = _progress_indices(data, k_pair, k_pe, n)
+    zz = encode_frames(enc_params, cfg.encoder, jnp.stack([data["images"][pe, hi], data["images"][pe, lo]]))
+    return {"z_pos": zz[0], "z_neg": zz[1], "c": data["text"][pe, data["instruction"][pe]], "w": w}
+
+
 def value_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: Array, batch: int) -> dict:
     """BCE examples under all 16 scene instructions + ranking pairs along successes, with latents real or imagined.
 
@@ -291,30 +330,164 @@ def value_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: Arr
         z = jnp.concatenate([z, z_im.astype(z.dtype)], 0)  # [B, N, D]
     out = {"bce": {"z": z, "c": c, "y": y}}
     # Ranking pairs: later vs earlier step of a successful episode before its first success, own instruction.
-    fsa = data["first_success"]
-    w = jnp.where(fsa >= 1, fsa, 0).astype(jnp.float32)
-    pe = jax.random.choice(k_pair, fsa.shape[0], (batch // 2,), p=w / jnp.maximum(w.sum(), 1.0))
-    u2 = jax.random.uniform(k_pe, (batch // 2, 2))
-    f = fsa[pe].astype(jnp.float32)
-    a_ = jnp.floor(u2[:, 0] * (f + 1)).astype(jnp.int32)
-    b_ = jnp.floor(u2[:, 1] * (f + 1)).astype(jnp.int32)
-    lo, hi = jnp.minimum(a_, b_), jnp.maximum(a_, b_)
-    hi = jnp.where(hi == lo, jnp.minimum(lo + 1, fsa[pe]), hi)
-    lo = jnp.where(hi == lo, jnp.maximum(hi - 1, 0), lo)
-    zz = encode_frames(enc_params, cfg.encoder, jnp.stack([data["images"][pe, hi], data["images"][pe, lo]]))
-    out["v_rank"] = {"z_pos": zz[0], "z_neg": zz[1], "c": data["text"][pe, data["instruction"][pe]],
-                     "w": (w.sum() > 0).astype(jnp.float32)}
+    out["v_rank"] = _progress_pairs(enc_params, cfg, data, k_pair, k_pe, batch // 2)
     return out
 
 
+def latents_at(cfg: PipelineConfig, data: dict, enc_params, wm_params, ep: Array, t: Array, key: Array,
+               n_im: int) -> Array:
+    """Latents of the states (ep [B], t [B]) -> [B, N, D]. The first B - n_im come from the frozen encoder; the last
+    n_im are imagined: the world model rolls out k steps from the real latent at t - k with the data's actions, k
+    uniform in 1..min(H, t) (a state at t = 0 has no past and stays real)."""
+    H = cfg.flow.H
+    n_re = ep.shape[0] - n_im
+    if not n_im:
+        return encode_frames(enc_params, cfg.encoder, data["images"][ep, t])  # [B, N, D]
+    e_i, t_i = ep[n_re:], t[n_re:]
+    k_max = jnp.minimum(H, t_i)  # [n_im]
+    k = jnp.clip(1 + jnp.floor(jax.random.uniform(key, t_i.shape) * k_max).astype(jnp.int32), 1, jnp.maximum(k_max, 1))
+    k = jnp.where(t_i == 0, 0, k)
+    s_i = t_i - k
+    # One encoder pass: the real states, then the imagined ones' starting frames.
+    z = encode_frames(enc_params, cfg.encoder, data["images"][jnp.concatenate([ep[:n_re], e_i]),
+                                                             jnp.concatenate([t[:n_re], s_i])])  # [B, N, D]
+    z0 = z[n_re:]
+    tt = jnp.clip(s_i[:, None] + jnp.arange(H)[None], 0, data["actions"].shape[1] - 1)  # steps past k are not read
+    z_im = _imagine(wm_params, cfg.wm, z0, data["states"][e_i, s_i], data["actions"][e_i[:, None], tt],
+                    jnp.maximum(k, 1))
+    z_im = jnp.where((k == 0)[:, None, None], z0, z_im.astype(z0.dtype))
+    return jnp.concatenate([z[:n_re], z_im], 0)  # [B, N, D]
+
+
+def rank_pair_indices(key: Array, success: Array, valid: Array, n: int) -> dict:
+    """Preference pairs from the automatic success signal, as indices into the device data.
+
+    success [E, T+1, J] bool (every scene instruction at every step), valid [E] (steps t <= valid[e] exist) ->
+      ep, t_pos, j_pos [n]: a successful (state, instruction), uniform over all (e, t, j) with success;
+      t_neg [n], w_state [n]: a step of the SAME episode where j_pos fails (uniform over those steps): "success beats
+        failure under the same instruction"; weight 0 where the episode has none;
+      j_neg [n], w_instr [n]: an instruction failing in the state (ep, t_pos) (uniform over those): "in a success state
+        the succeeding instruction beats a failing one" (mismatched instructions, wrong-colour distractors included;
+        with expert demos the succeeding instruction is the episode's own); weight 0 where none fails.
+    All weights are 0 when nothing succeeds anywhere. Negatives stay inside the positive's episode, so the text of
+    c+ means the same objects on both sides of a pair (scenes differ in colours between episodes).
+    """
+    E, T1, J = success.shape
+    k_pos, k_t, k_j = jax.random.split(key, 3)
+    in_range = jnp.arange(T1)[None] <= valid[:, None]  # [E, T+1]
+    pos = (success & in_range[..., None]).reshape(-1).astype(jnp.float32)  # [E (T+1) J]
+    any_pos = pos.sum() > 0
+    flat = jax.random.choice(k_pos, pos.shape[0], (n,), p=pos / jnp.maximum(pos.sum(), 1.0))
+    ep, rest = flat // (T1 * J), flat % (T1 * J)
+    t_pos, j_pos = rest // J, rest % J
+    neg_t = in_range[ep] & ~success[ep, :, j_pos]  # [n, T+1]
+    neg_j = ~success[ep, t_pos]  # [n, J]
+    t_neg = jax.random.categorical(k_t, jnp.where(neg_t, 0.0, -jnp.inf))  # [n]
+    j_neg = jax.random.categorical(k_j, jnp.where(neg_j, 0.0, -jnp.inf))  # [n]
+    f32 = lambda b: (b & any_pos).astype(jnp.float32)  # noqa: E731
+    return {"ep": ep.astype(jnp.int32), "t_pos": t_pos.astype(jnp.int32), "j_pos": j_pos.astype(jnp.int32),
+            "t_neg": t_neg.astype(jnp.int32), "w_state": f32(neg_t.any(-1)),
+            "j_neg": j_neg.astype(jnp.int32), "w_instr": f32(neg_j.any(-1))}
+
+
+def rank_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: Array, batch: int) -> dict:
+    """Preference pairs for the "rank" objective -> {"z_pos", "z_neg" [P, N, D], "c_pos", "c_neg" [P, 384],
+    "w" [P]} with P = 3 * (batch // 2): ``rank_pair_indices``' two kinds on latents real for the first half of the
+    pairs and imagined by the world model for the rest (both sides of a pair alike), then the progress pairs of
+    ``value_batch`` (later beats earlier before the first success, own instruction, real latents)."""
+    n = batch // 2
+    k_idx, k_z, k_pair, k_pe = jax.random.split(key, 4)
+    ix = rank_pair_indices(k_idx, data["success"], data["valid"], n)
+    pe, hi, lo, w_prog = _progress_indices(data, k_pair, k_pe, n)
+    n_im = int(round(n * cfg.imagined_fraction)) if wm_params is not None else 0
+    r = n - n_im
+    ep, tp, tn = ix["ep"], ix["t_pos"], ix["t_neg"]
+    # One latents_at call: [pos real, neg real, progress later, progress earlier | pos imagined, neg imagined].
+    cat = lambda *xs: jnp.concatenate(xs, 0)  # noqa: E731
+    zz = latents_at(cfg, data, enc_params, wm_params, cat(ep[:r], ep[:r], pe, pe, ep[r:], ep[r:]),
+                    cat(tp[:r], tn[:r], hi, lo, tp[r:], tn[r:]), k_z, 2 * n_im)  # [4n, N, D]
+    o = 2 * r + 2 * n  # start of the imagined block
+    z_pos = cat(zz[:r], zz[o:o + n_im])  # [n, N, D]
+    z_neg = cat(zz[r:2 * r], zz[o + n_im:])
+    z_hi, z_lo = zz[2 * r:2 * r + n], zz[2 * r + n:o]
+    c_pos, c_neg = data["text"][ep, ix["j_pos"]], data["text"][ep, ix["j_neg"]]  # [n, 384]
+    c_prog = data["text"][pe, data["instruction"][pe]]
+    return {"z_pos": cat(z_pos, z_pos, z_hi), "z_neg": cat(z_neg, z_pos, z_lo),
+            "c_pos": cat(c_pos, c_pos, c_prog), "c_neg": cat(c_pos, c_neg, c_prog),
+            "w": cat(ix["w_state"], ix["w_instr"], jnp.broadcast_to(w_prog, (n,)))}
+
+
+TD_OWN_FRACTION = 0.5  # share of TD windows scored under the episode's own instruction (the rest: uniform of 16)
+
+
+def td_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: Array, batch: int) -> dict:
+    """World-model rollouts for the "td" objective: windows [t, t + H] inside valid steps, the data's chunk imagined
+    from the real latent, an instruction that is the episode's own with probability TD_OWN_FRACTION, else uniform.
+    -> {"z" [B, N, D], "s" [B, 7], "u" [B, H, 7], "c" [B, 384], "z_hat" [B, H, N, D]} (``jvf.value.td_components``
+    and ``v_td_components`` batches) and "y" [B, H+1]: the success labels of (z_t, z_hat_{t+1..t+H}) under c."""
+    H = cfg.flow.H
+    k_st, k_own, k_j = jax.random.split(key, 3)
+    ep, t = sample_starts(k_st, data["valid"], H, batch)
+    j = jnp.where(jax.random.uniform(k_own, (batch,)) < TD_OWN_FRACTION, data["instruction"][ep],
+                  jax.random.randint(k_j, (batch,), 0, data["success"].shape[-1]))
+    z = encode_frames(enc_params, cfg.encoder, data["images"][ep, t])  # [B, N, D]
+    s = data["states"][ep, t]
+    u = data["actions"][ep[:, None], t[:, None] + jnp.arange(H)[None]]  # [B, H, 7]
+    z_hat = jax.vmap(lambda zz, ss, uu: wm.rollout(wm_params, cfg.wm, zz, ss, uu))(z, s, u)  # [B, H, N, D]
+    y = data["success"][ep[:, None], t[:, None] + jnp.arange(H + 1)[None], j[:, None]].astype(jnp.float32)
+    return {"z": z, "s": s, "u": u, "c": data["text"][ep, j], "z_hat": jax.lax.stop_gradient(z_hat).astype(z.dtype),
+            "y": y}
+
+
 def value_loss_fn(cfg: PipelineConfig):
-    vcfg = cfg.value
+    """The value stage's ``loss_fn(params, batch, key) -> (loss, metrics)`` for ``cfg.value_objective``.
+
+    All objectives draw from the same device data, with the same batch size and real/imagined mix; the ValueConfig's
+    ``*_weight`` fields are not read here (they weight ``jvf.value.loss``). Metrics 1-3 of ``jvf.evaluate`` score
+    ``jvf.value.score``, the ensemble-mean V logit, under every objective: V is trained by each of them.
+
+      bce_rank  bce + rank_weight * v_rank: ``value_batch``'s success BCE on V plus its progress pairs.
+      bce       ``value_batch``'s success BCE on V only (seed 4.1).
+      rank      -log sigmoid(V(z+, c+) - V(z-, c-)) only, no BCE (seed 4.2), over ``rank_batch``'s pairs: success
+                beats failure under the same instruction; in a success state the succeeding (own) instruction beats
+                a failing one; later beats earlier before the first success. Each valid pair weighs the same.
+      td        seed 4.3, on ``td_batch``'s world-model rollouts of batch // 2 windows (H + 1 latents each: the
+                real z_t, then H imagined): r by success BCE (``reward_loss``) on every latent of them; V by
+                ``v_td_components`` and Q by ``td_components`` (td + cql_weight * cql, the conservative penalty on
+                random chunks), both against ensemble-pessimistic targets over td_horizon imagined steps;
+                loss = reward + v_td + td + cql_weight * cql. V never sees a success label: it learns only through
+                r and its own bootstrap.
+    """
+    if cfg.value_objective not in VALUE_OBJECTIVES:
+        raise PipelineError(f"unknown value objective {cfg.value_objective!r}; choose one of "
+                            f"{', '.join(VALUE_OBJECTIVES)}")
+    vcfg, objective, B = cfg.value, cfg.value_objective, cfg.value_train.batch
 
     def loss_fn(params, batch, key):
-        b = value_batch(cfg, batch["data"], batch["enc"], batch.get("wm"), key, cfg.value_train.batch)
-        bce = value_mod.bce_loss(params, vcfg, b["bce"])
-        rank = value_mod.v_rank_loss(params, vcfg, b["v_rank"]) * b["v_rank"]["w"]
-        return bce + cfg.rank_weight * rank, {"bce": bce, "v_rank": rank, "pos_rate": b["bce"]["y"].mean()}
+        data, enc_params, wm_params = batch["data"], batch["enc"], batch.get("wm")
+        if objective in ("bce_rank", "bce"):
+            b = value_batch(cfg, data, enc_params, wm_params, key, B)
+            bce = value_mod.bce_loss(params, vcfg, b["bce"])
+            metrics = {"bce": bce, "pos_rate": b["bce"]["y"].mean()}
+            if objective == "bce":
+                return bce, metrics
+            rank = value_mod.v_rank_loss(params, vcfg, b["v_rank"]) * b["v_rank"]["w"]
+            return bce + cfg.rank_weight * rank, dict(metrics, v_rank=rank)
+        if objective == "rank":
+            rb = rank_batch(cfg, data, enc_params, wm_params, key, B)
+            mask = jnp.broadcast_to(rb["w"][None], (vcfg.ensemble_size,) + rb["w"].shape)  # [E, P]
+            rank = value_mod.v_rank_loss(params, vcfg, dict(rb, mask=mask))
+            return rank, {"v_rank": rank, "valid_pairs": rb["w"].mean()}
+        k_td, k_cql = jax.random.split(key)
+        tb = td_batch(cfg, data, enc_params, wm_params, k_td, max(B // 2, 1))
+        x = jnp.concatenate([tb["z"][:, None], tb["z_hat"]], 1)  # [B/2, H+1, N, D]: real z_t, then imagined
+        rew = value_mod.reward_loss(params, vcfg, {"z": x.reshape((-1,) + x.shape[2:]), "y": tb["y"].reshape(-1),
+                                                   "c": jnp.repeat(tb["c"], x.shape[1], axis=0)})
+        v = value_mod.v_td_components(params, vcfg, tb)
+        q = value_mod.td_components(params, vcfg, tb, k_cql)
+        total = rew + v["v_td"] + q["td"] + vcfg.cql_weight * q["cql"]
+        return total, {"reward": rew, "v_td": v["v_td"], "q_td": q["td"], "cql": q["cql"],
+                       "v_target_mean": v["target"].mean(), "pos_rate": tb["y"].mean()}
 
     return loss_fn
 
@@ -465,6 +638,9 @@ def train_prior(cfg, data, enc_params, key, *, progress=True, log_every=100, max
 
 def train_value(cfg, data, enc_params, wm_params, key, *, progress=True, log_every=100, max_seconds=None,
                 resume=None):
+    if cfg.value_objective == "td" and wm_params is None:
+        raise PipelineError("value objective 'td' bootstraps through the world model; train the world_model stage "
+                            "first")
     params = jax.jit(value_mod.init, static_argnums=1)(key, cfg.value)
     batch = {"data": data, "enc": enc_params, "wm": wm_params}
     return _train_with("value", cfg.value, cfg.value_train, params, value_loss_fn(cfg), batch,
@@ -512,6 +688,20 @@ def _read_manifest(out: Path) -> dict:
     return {}
 
 
+def config_mismatch(stored: dict | None, cfg: PipelineConfig) -> list[str]:
+    """Top-level PipelineConfig fields where a manifest's stored ``configs`` differs from ``cfg`` ([] = same; a
+    manifest without configs matches anything). A field in FIELDS_ADDED_LATER that the manifest lacks reads as the
+    value it implies, so manifests written before the field existed stay valid."""
+    if stored is None:
+        return []
+    now = checkpoint.config_to_json(cfg)
+    if not isinstance(stored, dict) or stored.get("type") != now["type"]:
+        return ["type"]
+    old = {**FIELDS_ADDED_LATER, **stored.get("fields", {})}
+    names = sorted(set(old) | set(now["fields"]))
+    return [n for n in names if old.get(n, "<missing>") != now["fields"].get(n, "<missing>")]
+
+
 def _write_manifest(out: Path, manifest: dict) -> None:
     checkpoint.atomic_write(str(out / MANIFEST), json.dumps(manifest, indent=1, default=str).encode())
 
@@ -552,9 +742,11 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
     data_digest = hashlib.sha256(json.dumps(ds.manifest["shards"], sort_keys=True).encode()).hexdigest()
     if manifest.get("data_digest") not in (None, data_digest):
         raise PipelineError(f"{str(out)!r} was trained on a different dataset; choose another --out or delete it")
-    if manifest.get("configs") not in (None, checkpoint.config_to_json(cfg)):
+    differ = config_mismatch(manifest.get("configs"), cfg)
+    if differ:
         raise PipelineError(f"{str(out)!r} holds checkpoints of config {manifest.get('config')!r} with other "
-                            f"settings than {cfg.name!r} now; choose another --out or delete it")
+                            f"settings than {cfg.name!r} now (differs in {', '.join(differ)}); choose another --out "
+                            f"or delete it")
     manifest.update(
         format="jvf.pipeline/1", env=env, config=cfg.name, configs=checkpoint.config_to_json(cfg),
         data_dir=str(data_dir), data_digest=data_digest, data_config=ds.config, data_counts=ds.manifest.get("counts"),
@@ -609,6 +801,9 @@ def main(argv=None) -> int:
     ap.add_argument("--text-table", default=None, help="npz from `python -m jvf.language table` (no MiniLM needed)")
     for st in ("encoder", "wm", "prior", "value"):
         ap.add_argument(f"--{st}-steps", type=int, default=None)
+    ap.add_argument("--value-objective", default=None,
+                    help=f"value stage objective, one of {', '.join(VALUE_OBJECTIVES)} (default: the config's, "
+                         f"{PipelineConfig.__dataclass_fields__['value_objective'].default})")
     ap.add_argument("--budget", default="", help="per-stage wall-time caps in s, e.g. encoder=40,world_model=90")
     ap.add_argument("--ckpt-every", type=int, default=500, help="mid-stage checkpoint period (steps)")
     ap.add_argument("--no-progress", action="store_true")
@@ -616,6 +811,8 @@ def main(argv=None) -> int:
     try:
         cfg = get_config(args.config, encoder_train=args.encoder_steps, wm_train=args.wm_steps,
                          prior_train=args.prior_steps, value_train=args.value_steps)
+        if args.value_objective is not None:
+            cfg = dataclasses.replace(cfg, value_objective=args.value_objective)
         stages = [s for s in args.stages.split(",") if s]
         try:
             budgets = {k: float(v) for k, v in (item.split("=") for item in args.budget.split(",") if item)}

@@ -44,8 +44,23 @@ optional bootstrap mask ``batch["mask"]`` [E, B] of per-member example weights (
 * ``bce_loss``    {"z": [B,N,D], "c": [B,text_dim], "y": [B]}                     V success classification (4.1)
 * ``reward_loss`` {"z": [B,N,D], "c": [B,text_dim], "y": [B]}                     r per-step event classification
 * ``rank_loss``   {"z","s","c","u_pos","u_neg"} for Q, or {"z_pos","z_neg","c"} for V   preferences (4.2)
-* ``td_loss``     {"z","s","u","c", "z_hat": [B,T',N,D] (T' >= td_horizon)} or a ``rollout_fn``   TD (4.3)
+* ``td_loss``     {"z","s","u","c", "z_hat": [B,T',N,D] (T' >= td_horizon)} or a ``rollout_fn``   TD of Q (4.3)
+* ``v_td_components`` {"z": [B,N,D], "c", "z_hat": [B,T',N,D]}   TD of V along imagined rollouts (4.3), see below
 * ``loss``        the weighted sum of the above selected by the config's weights.
+
+``v_rank_loss`` pairs may also carry their own instruction per side (``c_pos`` / ``c_neg`` instead of one ``c``):
+(z+, c+) beats (z-, c-), e.g. the same state under its succeeding vs a failing instruction.
+
+TD of V. ``td_components`` trains Q against Sigma gamma^{i-1} r + gamma^T V with V frozen in the target, so nothing
+there trains V. ``v_td_components`` bootstraps V itself through world-model rollouts: V's sigmoid is read as the
+(1 - gamma)-normalised discounted success occupancy under the data's actions,
+    sigma(V(z_t)) ~= (1 - gamma) sum_{i=1..T} gamma^{i-1} sigma(r(z_hat_{t+i})) + gamma^T sigma(V(z_hat_{t+T})),
+i.e. the probability that the state at a Geometric(1 - gamma) future time is a success. It lies in [0, 1], so V
+stays a logit, and the target is taken in probability space whatever ``td_space`` says. With r a per-step success
+classifier, its fixed point is 1 in absorbing success states, gamma^k-ish k steps before success and 0 under an
+instruction that never succeeds. Targets are ensemble-pessimistic (mean - td_pessimism * std, clipped to [0, 1]),
+gradient-stopped, and use the short ``td_horizon``; V is trained with the sigmoid cross-entropy against them at every
+position of the rollout that has td_horizon imagined steps after it (position 0 is the real latent).
 """
 
 from __future__ import annotations
@@ -367,10 +382,16 @@ def q_rank_loss(params: Params, cfg: ValueConfig, batch: dict) -> Array:
 
 
 def v_rank_loss(params: Params, cfg: ValueConfig, batch: dict) -> Array:
-    """State preference loss -log sigmoid(V(z+) - V(z-)) ("later step of a success beats an earlier one",
-    "success beats failure"). batch: z_pos [B, N, D], z_neg [B, N, D], c [B, text_dim], optional mask [E, B]."""
+    """State preference loss -log sigmoid(V(z+, c+) - V(z-, c-)) ("later step of a success beats an earlier one",
+    "success beats failure", "in a success state its instruction beats a failing one").
+
+    batch: z_pos [B, N, D], z_neg [B, N, D], and either c [B, text_dim] (both sides) or c_pos, c_neg [B, text_dim];
+    optional mask [E, B] (per-member pair weights; a pair of weight 0 is ignored).
+    """
     v = _batched(lambda z, c: value(params, cfg, z, c), 0, 0)
-    diff = v(batch["z_pos"], batch["c"]) - v(batch["z_neg"], batch["c"])  # [E, B]
+    c_pos = batch["c_pos"] if "c_pos" in batch else batch["c"]
+    c_neg = batch["c_neg"] if "c_neg" in batch else batch["c"]
+    diff = v(batch["z_pos"], c_pos) - v(batch["z_neg"], c_neg)  # [E, B]
     return _member_mean(-jax.nn.log_sigmoid(diff), batch.get("mask"))
 
 
@@ -473,6 +494,48 @@ def td_loss(
     """Scalar TD loss = td + cql_weight * cql. See ``td_components`` for the batch and the terms."""
     t = td_components(params, cfg, batch, key, rollout_fn=rollout_fn, target_params=target_params)
     return t["td"] + cfg.cql_weight * t["cql"]
+
+
+def v_td_components(params: Params, cfg: ValueConfig, batch: dict, *, target_params: Params | None = None) -> dict:
+    """TD of V along world-model rollouts (seed 4.3; see the module docstring for the target) ->
+    {"v_td": [], "target": [B, K], "v": [E, B, K]} with K = T' - td_horizon + 1 trained positions.
+
+    batch: z [B, N, D] the real latent z_t; c [B, text_dim]; z_hat [B, T', N, D] = z_hat_{t+1..t+T'} imagined from
+      (z_t, s_t) with the data's chunk (T' >= td_horizon); optional mask [E, B].
+    Position k = 0..K-1 is the latent x_k (x_0 = z, x_k = z_hat[k-1]); its target is, per member e,
+      G_e = (1 - gamma) sum_{i=1..T} gamma^{i-1} sigmoid(r_e(x_{k+i})) + gamma^T sigmoid(V_e(x_{k+T})),
+      target = clip(mean_e G_e - td_pessimism * std_e G_e, 0, 1), gradient-stopped (from ``target_params`` if given).
+    v_td = mean over members, (masked) examples and positions of sigmoid-BCE(V_e(x_k) logit, target).
+    """
+    T = cfg.td_horizon
+    z_hat = batch["z_hat"]
+    if z_hat.shape[1] < T:
+        raise ValueError(f"z_hat has {z_hat.shape[1]} steps, fewer than td_horizon={T}")
+    x = jnp.concatenate([batch["z"][:, None], jax.lax.stop_gradient(z_hat)], axis=1)  # [B, T'+1, N, D]
+    K = z_hat.shape[1] - T + 1
+    c = batch["c"]
+
+    def heads(p_all):  # -> V logits, r logits, each [E, B, T'+1]; one trunk pass per latent
+        def member(p):
+            feat = jax.vmap(jax.vmap(lambda xi, ci: features(p, cfg, xi, ci), (0, None)), (0, 0))(x, c)  # [B, T'+1, F]
+            return _scalar_head(p["value"], feat), _scalar_head(p["reward"], feat)
+
+        return jax.vmap(member)(p_all)
+
+    v_all, r_all = heads(params)
+    if target_params is None:
+        v_tgt, r_tgt = v_all, r_all
+    else:
+        v_tgt, r_tgt = heads(target_params)
+    v_tgt, r_tgt = jax.lax.stop_gradient(v_tgt), jax.lax.stop_gradient(r_tgt)
+    idx = jnp.arange(K)[:, None] + 1 + jnp.arange(T)[None]  # [K, T]: x_{k+1..k+T}
+    r_win = jax.nn.sigmoid(r_tgt[:, :, idx])  # [E, B, K, T]
+    g = (1.0 - cfg.gamma) * jnp.sum(_discounts(cfg, T) * r_win, axis=-1) \
+        + cfg.gamma**T * jax.nn.sigmoid(v_tgt[:, :, T:T + K])  # [E, B, K]
+    target = jnp.clip(_pessimistic(g, cfg.td_pessimism), 0.0, 1.0)  # [B, K]
+    v = v_all[:, :, :K]  # [E, B, K]
+    ce = optax.sigmoid_binary_cross_entropy(v, jnp.broadcast_to(target[None], v.shape)).mean(-1)  # [E, B]
+    return {"v_td": _member_mean(ce, batch.get("mask")), "target": target, "v": v}
 
 
 _OBJECTIVES = ("bce", "reward", "q_rank", "v_rank", "td")

@@ -1,0 +1,153 @@
+"""The value stage's objectives (``PipelineConfig.value_objective``: bce_rank, bce, rank, td), on the tiny config.
+
+Training runs reuse the session's ``tiny_run`` encoder and world model (copied, never retrained) and train only the
+value stage for a few steps; the pair sampler and the TD-of-V target are checked on hand-made cases.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jvf import pipeline
+from jvf import value as V
+
+SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "drawer" / pipeline.MANIFEST
+
+
+def _frozen_copy(src: Path, dst: Path) -> Path:
+    """A checkpoint dir holding only the encoder and world-model stages of ``src``."""
+    dst.mkdir(parents=True)
+    for stage in ("encoder", "world_model"):
+        shutil.copytree(src / stage, dst / stage)
+    return dst
+
+
+@pytest.mark.parametrize("objective", ["rank", "td"])
+def test_objective_trains_the_value_stage(tiny_run, tmp_path, objective):
+    ds, out, cfg, _ = tiny_run
+    dst = _frozen_copy(out, tmp_path / "drawer")
+    c = dataclasses.replace(cfg, value_objective=objective, value_train=dataclasses.replace(cfg.value_train, steps=4))
+    man = pipeline.run("drawer", ds, dst, c, stages=["value"], progress=False, command="test")
+    m = man["stages"]["value"]["metrics"]
+    assert m["steps_done"] == 4 and all(np.isfinite(v) for v in m.values()), m
+    want = {"rank": {"v_rank", "valid_pairs"}, "td": {"reward", "v_td", "q_td", "cql", "v_target_mean"}}[objective]
+    assert want <= set(m) and "bce" not in m
+    assert man["configs"]["fields"]["value_objective"] == objective
+    assert set(man["stages"]) == {"value"}
+    params, _ = pipeline.load_stage(dst, "value", c.value)
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(params))
+
+
+def test_cli_flag_round_trips_and_another_objective_is_refused(tiny_run, tmp_path, capsys):
+    ds, out, _, _ = tiny_run
+    dst = _frozen_copy(out, tmp_path / "drawer")
+    argv = ["--env", "drawer", "--data", str(ds), "--out", str(dst), "--config", "tiny", "--stages", "value",
+            "--no-progress"]
+    assert pipeline.main(argv + ["--value-objective", "bce"]) == 0
+    man = json.loads((dst / pipeline.MANIFEST).read_text())
+    assert man["configs"]["fields"]["value_objective"] == "bce"
+    assert "--value-objective bce" in man["stages"]["value"]["command"]
+    m = man["stages"]["value"]["metrics"]
+    assert {"bce", "pos_rate"} <= set(m) and "v_rank" not in m and np.isfinite(m["loss"])
+    capsys.readouterr()
+    assert pipeline.main(argv + ["--value-objective", "rank"]) == 2
+    assert "differs in value_objective" in capsys.readouterr().err
+    assert pipeline.main(argv + ["--value-objective", "mse"]) == 2
+    assert "unknown value objective 'mse'; choose one of bce_rank, bce, rank, td" in capsys.readouterr().err
+
+
+def test_unknown_objective_is_a_clear_error(tiny_run):
+    cfg = tiny_run[2]
+    with pytest.raises(pipeline.PipelineError, match="unknown value objective 'BCE'; choose one of bce_rank, bce"):
+        dataclasses.replace(cfg, value_objective="BCE")
+
+
+def test_manifests_from_before_the_field_stay_valid(tiny_run, tmp_path):
+    ds, out, cfg, _ = tiny_run
+    copy = tmp_path / "drawer"
+    shutil.copytree(out, copy)
+    man = json.loads((copy / pipeline.MANIFEST).read_text())
+    del man["configs"]["fields"]["value_objective"]
+    (copy / pipeline.MANIFEST).write_text(json.dumps(man))
+    assert pipeline.config_mismatch(man["configs"], cfg) == []
+    assert pipeline.config_mismatch(man["configs"], dataclasses.replace(cfg, value_objective="td")) == \
+        ["value_objective"]
+    before = (copy / "value" / "latest").read_text()
+    pipeline.run("drawer", ds, copy, cfg, progress=False)  # accepted; every stage is done, nothing retrains
+    assert (copy / "value" / "latest").read_text() == before
+    shipped = json.loads(SHIPPED.read_text())
+    assert pipeline.config_mismatch(shipped["configs"], pipeline.get_config("small")) == []
+
+
+def test_rank_pair_indices_hand_made():
+    E, T1, J = 3, 5, 3
+    success = np.zeros((E, T1, J), bool)
+    success[0, 3:, 0] = True  # episode 0: instruction 0 from t = 3 (t = 4 lies past valid_steps = 3)
+    success[0, :, 2] = True  # ... instruction 2 holds throughout: no failing step to pair with
+    success[1, 2, 1] = True  # episode 1: instruction 1 only at t = 2
+    success[2, 1] = True  # episode 2: every instruction at t = 1: no failing instruction there
+    valid = np.array([3, 4, 4])
+    n = 4000
+    pairs = jax.jit(pipeline.rank_pair_indices, static_argnums=3)
+    ix = jax.device_get(pairs(jax.random.key(0), jnp.asarray(success), jnp.asarray(valid), n))
+    positives = {(0, 3, 0), (0, 0, 2), (0, 1, 2), (0, 2, 2), (0, 3, 2), (1, 2, 1), (2, 1, 0), (2, 1, 1), (2, 1, 2)}
+    drawn = list(zip(ix["ep"].tolist(), ix["t_pos"].tolist(), ix["j_pos"].tolist()))
+    assert set(drawn) == positives  # only successes within valid steps, all of them
+    counts = np.array([drawn.count(p) for p in sorted(positives)])
+    assert np.all(np.abs(counts / n - 1 / len(positives)) < 0.03)  # uniform over successes
+    for i, (e, t, j) in enumerate(drawn):
+        # Same instruction, same episode, a step inside valid steps where it fails.
+        has_fail = bool((~success[e, : valid[e] + 1, j]).any())
+        assert ix["w_state"][i] == float(has_fail)
+        if has_fail:
+            assert ix["t_neg"][i] <= valid[e] and not success[e, ix["t_neg"][i], j]
+        # Same state, an instruction that fails there.
+        has_other = bool((~success[e, t]).any())
+        assert ix["w_instr"][i] == float(has_other)
+        if has_other:
+            assert not success[e, t, ix["j_neg"][i]]
+    assert {int(x) for x in ix["t_neg"][(ix["ep"] == 1)]} == {0, 1, 3, 4}
+    none = jax.device_get(pairs(jax.random.key(1), jnp.zeros((E, T1, J), bool), jnp.asarray(valid), n))
+    assert not none["w_state"].any() and not none["w_instr"].any()
+
+
+def test_v_td_target_and_loss_by_hand():
+    cfg = V.ValueConfig(num_tokens=4, token_dim=8, text_dim=16, horizon=3, width=16, heads=2, num_queries=2,
+                        head_hidden=16, action_embed=4, ensemble_size=3, td_horizon=2, gamma=0.9,
+                        td_pessimism=0.5)
+    k_p, k_z, k_c, k_h = jax.random.split(jax.random.key(0), 4)
+    params = V.init(k_p, cfg)
+    B, Tp = 2, 3
+    batch = {"z": jax.random.normal(k_z, (B, 4, 8)), "c": jax.random.normal(k_c, (B, 16)),
+             "z_hat": jax.random.normal(k_h, (B, Tp, 4, 8))}
+    K = Tp - cfg.td_horizon + 1
+    # One program: the components and the gradient of v_td.
+    fwd_bwd = jax.jit(jax.value_and_grad(lambda p, b: (lambda o: (o["v_td"], o))(V.v_td_components(p, cfg, b)),
+                                         has_aux=True))
+    (_, out), grads = jax.device_get(fwd_bwd(params, batch))
+    assert out["target"].shape == (B, K) and out["v"].shape == (3, B, K)
+    # Reference: every member's V and r logits on x_0 = z, x_i = z_hat[i - 1], one example at a time.
+    xs = jnp.concatenate([batch["z"][:, None], batch["z_hat"]], 1)  # [B, T'+1, N, D]
+    heads = jax.jit(jax.vmap(jax.vmap(lambda x, c: (V.value(params, cfg, x, c), V.reward(params, cfg, x, c)),
+                                      (0, None)), (0, 0)))
+    v, r = (np.moveaxis(np.asarray(a), -1, 0) for a in heads(xs, batch["c"]))  # [E, B, T'+1]
+    sig = lambda x: 1 / (1 + np.exp(-x))  # noqa: E731
+    ce = []
+    for b in range(B):
+        for k in range(K):
+            g = (1 - 0.9) * (sig(r[:, b, k + 1]) + 0.9 * sig(r[:, b, k + 2])) + 0.81 * sig(v[:, b, k + 2])  # [E]
+            tgt = np.clip(g.mean() - 0.5 * g.std(), 0.0, 1.0)
+            np.testing.assert_allclose(out["target"][b, k], tgt, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(out["v"][:, b, k], v[:, b, k], rtol=1e-5, atol=1e-6)
+            ce.append(-(tgt * np.log(sig(v[:, b, k])) + (1 - tgt) * np.log(1 - sig(v[:, b, k]))))
+    np.testing.assert_allclose(out["v_td"], np.mean(ce), rtol=1e-5)
+    # The target is gradient-stopped: the r head (seen only inside the target) gets no gradient.
+    assert all(not np.abs(np.asarray(x)).sum() for x in jax.tree_util.tree_leaves(grads["reward"]))
+    assert any(np.abs(np.asarray(x)).sum() for x in jax.tree_util.tree_leaves(grads["value"]))
