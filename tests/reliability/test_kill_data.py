@@ -1,6 +1,7 @@
 """SIGKILL ``python -m jvf.data generate`` at random points inside three different shards; every kill leaves the
-listed shards valid (checksums verified), nothing half-written is listed, and the resumed runs end with shards that
-are bit-identical to an uninterrupted generation.
+listed shards valid (checksums verified), nothing half-written is listed, every MCAP episode log it was writing reads
+back up to its last complete chunk, and the resumed runs end with shards that are bit-identical to an uninterrupted
+generation and with every episode log complete.
 
 The subprocesses run the same tiny generation program (batch 2, 5 steps, 16 px) as tests/test_data.py and the
 in-process reference below, so the persistent compilation cache serves all of them after one compile.
@@ -48,10 +49,33 @@ def _env():
     return env
 
 
+def _cmd(out: Path) -> list[str]:
+    return [sys.executable, *ARGS, "--out", str(out), "--log-fraction", "1", "--log-dir", str(out.parent / "logs")]
+
+
+def _check_logs(log_dir: Path, complete: bool) -> list[str]:
+    """Every episode log reads back: whole, or (a log cut by the kill) up to its last complete chunk with the damage
+    named. -> the recovery messages."""
+    from jvf import logs
+
+    notes = []
+    for f in sorted(log_dir.glob("*.mcap")) if log_dir.exists() else []:
+        ep = logs.read_log(f)
+        if ep.error is None:
+            assert ep.info["source"] == "data"
+            assert ep.num_steps == CFG.num_steps + 1 and logs.validate_schemas(ep) == []
+        else:
+            assert not complete, ep.error
+            assert "recovered" in ep.error and ep.num_steps <= CFG.num_steps + 1
+            notes.append(ep.error)
+        assert np.isfinite(ep.states()).all()
+    return notes
+
+
 def _run_until(out: Path, shards_listed: int, delay: float, timeout: float = 300.0) -> bool:
     """Start generation; once the manifest lists ``shards_listed`` shards, wait ``delay`` s (so the kill lands at a
     random point of the next shard's simulation or write) and SIGKILL it. -> killed (False: it finished first)."""
-    p = subprocess.Popen([sys.executable, *ARGS, "--out", str(out)], env=_env(), stdout=subprocess.DEVNULL,
+    p = subprocess.Popen(_cmd(out), env=_env(), stdout=subprocess.DEVNULL,
                          stderr=subprocess.PIPE)
     t0 = time.time()
     try:
@@ -99,11 +123,13 @@ def test_sigkill_inside_three_shards_then_resume(reference, tmp_path):
             assert len(ds) == 2 * n
             assert all(reference[k] == v for k, v in _digest(out).items()
                        if k.split("/")[0] in {s["name"] for s in ds.manifest["shards"]})
+        _check_logs(tmp_path / "logs", complete=False)
     assert any(k for _, _, k in kills), f"no run was killed before it finished: {kills}"
-    r = subprocess.run([sys.executable, *ARGS, "--out", str(out)], env=_env(), capture_output=True, text=True,
-                       timeout=300)
+    r = subprocess.run(_cmd(out), env=_env(), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads(r.stdout.strip().splitlines()[-1])["complete"]
     assert _digest(out) == reference  # bit-identical to the uninterrupted run
     assert not list(out.glob(".tmp-*"))
     assert len(Dataset(out, verify=True)) == CFG.episodes
+    assert len(list((tmp_path / "logs").glob("*.mcap"))) == CFG.episodes
+    assert _check_logs(tmp_path / "logs", complete=True) == []
