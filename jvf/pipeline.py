@@ -59,8 +59,9 @@ STAGES = ("encoder", "world_model", "prior", "value")
 MANIFEST = "manifest.json"
 VALUE_OBJECTIVES = ("bce_rank", "bce", "rank", "td")
 # PipelineConfig fields added after checkpoints were shipped, with the value that a manifest written before the field
-# existed implies (what the code did then). The manifest's config check reads a missing field as this value.
-FIELDS_ADDED_LATER = {"value_objective": "bce_rank"}
+# existed implies: what the code did then (value_objective), or the default of a field that only an objective added
+# with it reads (td_cql_margin). The manifest's config check reads a missing field as this value.
+FIELDS_ADDED_LATER = {"value_objective": "bce_rank", "td_cql_margin": 1.0}
 
 
 class PipelineError(ValueError):
@@ -99,6 +100,11 @@ class PipelineConfig:
     imagined_fraction: float = 0.5  # share of value examples whose latent the world model imagines
     rank_weight: float = 0.5  # V ranking loss weight in the "bce_rank" value objective
     value_objective: str = "bce_rank"  # one of VALUE_OBJECTIVES; see value_loss_fn
+    # "td" only: its conservative penalty is hinged. Random chunks are pushed down only until their soft maximum sits
+    # td_cql_margin below the data chunk's Q (the gap-threshold form of CQL, in Q's units, where one predicted
+    # success event counts up to 1). Unhinged, the penalty has no minimum: on data/drawer_cpu it drove Q of random
+    # chunks to about -500 in 1000 steps, and its gradient then took over the global-norm clip of every head.
+    td_cql_margin: float = 1.0
     heldout_fraction: float = 0.1
     seed: int = 0
 
@@ -453,8 +459,9 @@ def value_loss_fn(cfg: PipelineConfig):
                 a failing one; later beats earlier before the first success. Each valid pair weighs the same.
       td        seed 4.3, on ``td_batch``'s world-model rollouts of batch // 2 windows (H + 1 latents each: the
                 real z_t, then H imagined): r by success BCE (``reward_loss``) on every latent of them; V by
-                ``v_td_components`` and Q by ``td_components`` (td + cql_weight * cql, the conservative penalty on
-                random chunks), both against ensemble-pessimistic targets over td_horizon imagined steps;
+                ``v_td_components`` and Q by ``td_components``' td term, both against ensemble-pessimistic targets
+                over td_horizon imagined steps, plus cql_weight * cql, the conservative penalty on random chunks
+                hinged at td_cql_margin: cql = mean(relu(cql_gap + td_cql_margin));
                 loss = reward + v_td + td + cql_weight * cql. V never sees a success label: it learns only through
                 r and its own bootstrap.
     """
@@ -485,8 +492,9 @@ def value_loss_fn(cfg: PipelineConfig):
                                                    "c": jnp.repeat(tb["c"], x.shape[1], axis=0)})
         v = value_mod.v_td_components(params, vcfg, tb)
         q = value_mod.td_components(params, vcfg, tb, k_cql)
-        total = rew + v["v_td"] + q["td"] + vcfg.cql_weight * q["cql"]
-        return total, {"reward": rew, "v_td": v["v_td"], "q_td": q["td"], "cql": q["cql"],
+        cql = jnp.mean(jax.nn.relu(q["cql_gap"] + cfg.td_cql_margin))  # [E, B] -> []
+        total = rew + v["v_td"] + q["td"] + vcfg.cql_weight * cql
+        return total, {"reward": rew, "v_td": v["v_td"], "q_td": q["td"], "cql": cql, "cql_gap": q["cql"],
                        "v_target_mean": v["target"].mean(), "pos_rate": tb["y"].mean()}
 
     return loss_fn

@@ -422,7 +422,7 @@ def td_components(
     target_params: Params | None = None,
 ) -> dict:
     """The TD terms (seed 4.3), returned separately:
-    {"td": [], "cql": [], "target": [B], "q_data": [E, B], "q_ood": [E, B, M]}.
+    {"td": [], "cql": [], "target": [B], "q_data": [E, B], "q_ood": [E, B, M], "cql_gap": [E, B]}.
 
     batch: z [B, N, D], s [B, state_dim], u [B, H, m] (the data chunk), c [B, text_dim];
       z_hat [B, T', N, D] with T' >= td_horizon: the world model's rollout of (z, s, u) (precomputed; what training
@@ -434,6 +434,9 @@ def td_components(
 
     td  = mean_e mean_b (Q_e(z, s, u, c) - target_b)^2, target_b = ``td_target`` over the first td_horizon steps.
     cql = mean_e mean_b [tau * (logsumexp_j Q_e(u_ood_j) / tau - log M) - Q_e(u_data)]  (0 when Q ignores u).
+    cql_gap is that bracket per member and example, for callers that bound the penalty: ``cql`` alone is unbounded
+    below (it keeps pushing Q of random chunks down once they sit under the data chunk's), e.g.
+    mean(relu(cql_gap + margin)) stops pushing once random chunks score ``margin`` below the data chunk.
     """
     z, s, u, c = batch["z"], batch["s"], batch["u"], batch["c"]
     B = z.shape[0]
@@ -473,9 +476,11 @@ def td_components(
     tau = cfg.cql_temperature
     soft_max_ood = tau * (jax.nn.logsumexp(q_ood / tau, axis=-1) - math.log(M))  # [E, B]
     mask = batch.get("mask")
+    gap = soft_max_ood - q_data  # [E, B]
     return {
         "td": _member_mean(jnp.square(q_data - target[None]), mask),
-        "cql": _member_mean(soft_max_ood - q_data, mask),
+        "cql": _member_mean(gap, mask),
+        "cql_gap": gap,
         "target": target,
         "q_data": q_data,
         "q_ood": q_ood,

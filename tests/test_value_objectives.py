@@ -39,6 +39,7 @@ def test_objective_trains_the_value_stage(tiny_run, tmp_path, objective):
     assert m["steps_done"] == 4 and all(np.isfinite(v) for v in m.values()), m
     want = {"rank": {"v_rank", "valid_pairs"}, "td": {"reward", "v_td", "q_td", "cql", "v_target_mean"}}[objective]
     assert want <= set(m) and "bce" not in m
+    assert objective != "td" or m["cql"] >= 0.0  # the hinged conservative penalty
     assert man["configs"]["fields"]["value_objective"] == objective
     assert set(man["stages"]) == {"value"}
     params, _ = pipeline.load_stage(dst, "value", c.value)
@@ -74,7 +75,8 @@ def test_manifests_from_before_the_field_stay_valid(tiny_run, tmp_path):
     copy = tmp_path / "drawer"
     shutil.copytree(out, copy)
     man = json.loads((copy / pipeline.MANIFEST).read_text())
-    del man["configs"]["fields"]["value_objective"]
+    for field in pipeline.FIELDS_ADDED_LATER:
+        del man["configs"]["fields"][field]
     (copy / pipeline.MANIFEST).write_text(json.dumps(man))
     assert pipeline.config_mismatch(man["configs"], cfg) == []
     assert pipeline.config_mismatch(man["configs"], dataclasses.replace(cfg, value_objective="td")) == \
