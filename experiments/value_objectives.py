@@ -85,15 +85,28 @@ def markdown(res: dict) -> str:
         own = f"{_fmt(m.get('own_ranks_first'), 3)} ({m.get('success_states', 0)} states)"
         rho = f"{_fmt(m.get('progress_spearman_mean'), 3)} ({m.get('progress_episodes', 0)} episodes)"
         secs = _fmt(row.get("train_seconds"), 0) if row["score"] == "V" else "(same run)"
-        lines.append(f"| {row['objective']} | {SCORES[row['score']]} | {_fmt(m.get('auc_real'))} | "
-                     f"{_fmt(m.get('auc_imagined'))} | {own} | {rho} | {secs} |")
+        lines.append(f"| {row['objective']} | {SCORES[row['score']]} | {_fmt(m.get('auc_real'), 5)} | "
+                     f"{_fmt(m.get('auc_imagined'), 5)} | {own} | {rho} | {secs} |")
     lines += ["", "Metrics (jvf.evaluate.value_metrics): 1. success AUC over every (state, scene instruction) pair; "
               "2. share of success states where the own instruction scores highest of the 16; 3. mean Spearman rho "
               "of the score with t along successful held-out demos, t = 0 .. first success.", ""]
+    if res.get("git_dirty_files"):
+        lines.append(f"Uncommitted tracked files at run time: {', '.join(res['git_dirty_files'])}.")
     if res.get("bce_rank_reproduces_shipped") is not None:
         lines.append(f"Retrained bce_rank vs the shipped value stage: max |param difference| = "
                      f"{res['bce_rank_max_param_diff_vs_shipped']:.3g}.")
     return "\n".join(lines) + "\n"
+
+
+def _dirty_files() -> list[str]:
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
+                             check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return []
+    return [line[3:] for line in out.splitlines() if line.strip()]
 
 
 def main(argv=None) -> int:
@@ -186,7 +199,7 @@ def main(argv=None) -> int:
            "data_digest": digest, "config": base.name, "steps": base.value_train.steps,
            "batch": base.value_train.batch, "seed": base.seed, "heldout_episodes": int(len(held_eps)),
            "frozen_stages_from": {s: src["stages"].get(s, {}).get("git_revision") for s in FROZEN},
-           "objectives": objectives, "rows": rows}
+           "git_dirty_files": _dirty_files(), "objectives": objectives, "rows": rows}
     if "bce_rank" in objectives and pipeline.stage_done(ckpt, "value") and \
             base.value_train == pipeline.get_config(src["config"]).value_train:
         a, _ = pipeline.load_stage(ckpt, "value")
