@@ -261,8 +261,11 @@ def write_episode_logs(result: dict, out_dir: str | Path, *, env_name: str, spli
                                  image=rec["frames"][e] if j == 0 else None, plan=plan if j == 0 else None,
                                  warning=warn if j == 0 else None)
                     t += 1
-            labels = [{"text": TASK_NAMES[int(ALL_SPECS[j][0])] + f" {int(ALL_SPECS[j][1])}-{int(ALL_SPECS[j][2])}",
-                       "success": bool(recs[-1]["success_all"][e, j])} for j in range(len(ALL_SPECS))]
+            labels = [{"text": instruction_text(ALL_SPECS[j], result["block_colors"][e], result["bowl_colors"][e],
+                                                phrasing=0, split="train"),
+                       "success": bool(recs[-1]["success_all"][e, j]),
+                       "spec": {"task": TASK_NAMES[int(ALL_SPECS[j][0])], "a": int(ALL_SPECS[j][1]),
+                                "b": int(ALL_SPECS[j][2])}} for j in range(len(ALL_SPECS))]
             w.write_step(t, state=result["final_state_s"][e], success={
                 "success": bool(result["success"][e]), "labels": labels}, diverged=bool(result["diverged"][e]))
         written.append(path)

@@ -782,6 +782,7 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
             checkpoint.save(str(out / stage), metrics["steps_done"], jax.device_get(params), STAGE_CFG[stage][1](cfg),
                             metrics=metrics)
             checkpoint.atomic_write(str(out / stage / "train_log.json"), json.dumps(log, indent=1).encode())
+            train.save_loss_plot(log, str(out / stage / "loss.png"), title=f"{env} {stage} ({cfg.name})")
             resume.clear()  # the final checkpoint is written; the optimiser state is not shipped
             manifest["stages"][stage] = {
                 "metrics": metrics, "git_revision": revision, "command": command or " ".join(sys.argv),

@@ -192,22 +192,37 @@ def init_world_model_state(key: Array, wm_cfg: wm.WorldModelConfig, opt_cfg: Opt
 init_world_model_state_jit = jax.jit(init_world_model_state, static_argnums=(1, 2))  # one compile per config
 
 
-def save_loss_plot(history: list[dict], path: str, keys=("loss", "tf_loss", "rollout_loss")):
-    """Write a PNG of the logged losses against step (matplotlib, Agg backend)."""
+NOT_LOSSES = ("step", "lr", "grad_norm", "seconds", "pos_rate", "tau_mean", "mask_frac", "target_sq")
+
+
+def save_loss_plot(history: list[dict], path: str, keys=None, title: str | None = None):
+    """Write a PNG of the logged losses against step (matplotlib, Agg backend), atomically.
+
+    keys: the metrics to plot (default: every logged metric except ``NOT_LOSSES`` and the target-std monitors).
+    The y axis is logarithmic when every plotted value is positive."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    if keys is None:
+        keys = [k for k in (history[0] if history else {}) if k not in NOT_LOSSES and not k.startswith("target_std")]
     fig, ax = plt.subplots(figsize=(6, 4))
     steps = [h["step"] for h in history]
+    values = []
     for k in keys:
         if history and k in history[0]:
-            ax.plot(steps, [h[k] for h in history], label=k)
+            ys = [h[k] for h in history]
+            values += ys
+            ax.plot(steps, ys, label=k)
     ax.set_xlabel("step")
-    ax.set_ylabel("L1")
-    ax.set_yscale("log")
-    ax.legend()
+    ax.set_ylabel("loss")
+    if values and min(values) > 0:
+        ax.set_yscale("log")
+    if title:
+        ax.set_title(title)
+    if values:
+        ax.legend()
     fig.tight_layout()
     tmp = path + ".tmp.png"
     fig.savefig(tmp, dpi=100)

@@ -71,6 +71,13 @@ def test_planning_log_round_trip(result, tmp_path):
     np.testing.assert_allclose(ep.actions(), np.concatenate([r0["chunk"][0, :4], r1["chunk"][0, :2]]), rtol=1e-6)
     assert ep.info["reset_key"] == [int(x) for x in result["reset_keys"][0]]
     assert bool(ep.success) == bool(result["success"][0])
+    labels = ep.topic("/success")[-1].data["labels"]
+    from envs.tasks import ALL_SPECS
+
+    assert len(labels) == len(ALL_SPECS) and [lab["spec"]["task"] for lab in labels][0] == "drawer"
+    own = int(np.flatnonzero((ALL_SPECS == result["specs"][0]).all(1))[0])
+    assert labels[own]["success"] == bool(result["success"][0])
+    assert all(len(lab["text"].split()) >= 2 for lab in labels) and len({lab["text"] for lab in labels}) > 2
     with pytest.raises(FileExistsError):  # never overwrites without force
         mpc.write_episode_logs(result, tmp_path, env_name="drawer", split="train", planner="select", execute=4,
                                image_size=16)

@@ -25,6 +25,9 @@ def test_every_stage_writes_a_checkpoint_and_the_manifest(tiny_run):
                                                                           "value": "value_train"}[stage]).steps
         m = manifest["stages"][stage]["metrics"]
         assert all(np.isfinite(v) for v in m.values())
+        log = json.loads((out / stage / "train_log.json").read_text())
+        assert log and log[-1]["step"] == m["steps_done"] and np.isfinite(log[-1]["loss"])
+        assert (out / stage / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     on_disk = json.loads((out / pipeline.MANIFEST).read_text())
     assert on_disk["config"] == "tiny" and on_disk["env"] == "drawer"
     assert on_disk["train_episodes"] == [0, 7] and on_disk["heldout_episodes"] == [7, 8]
