@@ -81,3 +81,34 @@ def test_planning_log_round_trip(result, tmp_path):
     with pytest.raises(FileExistsError):  # never overwrites without force
         mpc.write_episode_logs(result, tmp_path, env_name="drawer", split="train", planner="select", execute=4,
                                image_size=16)
+
+
+def test_fallback_and_nonfinite_scores_are_logged_without_nans(result, tmp_path):
+    """An MPC step whose candidates all scored non-finite (the planner then returns the hold chunk, tested in
+    test_planners) leaves a /warning in the episode log, and no NaN or inf reaches the JSON payloads."""
+    import copy
+
+    bad = copy.deepcopy(result)
+    rec = bad["records"][0]
+    rec["fallback"] = np.ones_like(rec["fallback"])
+    rec["scores"] = np.full_like(rec["scores"], np.nan)
+    rec["predicted_values"] = np.full_like(rec["predicted_values"], np.inf)
+    path = mpc.write_episode_logs(bad, tmp_path, env_name="drawer", split="train", planner="select", execute=4,
+                                  image_size=16)[0]
+    ep = logs.read_log(path)
+    assert ep.error is None and logs.validate_schemas(ep) == []
+    warn = ep.topic("/warning")
+    assert len(warn) == 1 and warn[0].data["t"] == 0 and "hold" in warn[0].data["message"]
+    plan = ep.topic("/plan")[0].data
+    assert plan["fallback"] and plan["nonfinite_candidates"] == rec["scores"].shape[1]
+    assert all(np.isfinite(plan["candidate_values"])) and all(np.isfinite(plan["predicted_values"]))
+
+
+    def floats(x):
+        if isinstance(x, dict):
+            return [f for v in x.values() for f in floats(v)]
+        if isinstance(x, list):
+            return [f for v in x for f in floats(v)]
+        return [x] if isinstance(x, float) else []
+
+    assert all(np.isfinite(floats(m.data)).all() for msgs in ep.messages.values() for m in msgs)
