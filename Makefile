@@ -75,10 +75,10 @@ bench-plan: $(STAMP)
 # 2,000 MPC steps on the CPU with tiny models (issue #8's soak): RSS, recompilations, log completeness.
 SOAK_CKPT ?= /tmp/jvf-soak-ckpt
 soak: $(STAMP)
-	test -f $(SOAK_CKPT)/data/manifest.json || $(PYTHON) -m jvf.data generate --env drawer --episodes 4 \
-		--shard-episodes 2 --batch 2 --steps 5 --image-size 16 --seed 3 --source mix --out $(SOAK_CKPT)/data
-	test -f $(SOAK_CKPT)/drawer/manifest.json || $(PYTHON) -m jvf.pipeline --env drawer --data $(SOAK_CKPT)/data \
-		--out $(SOAK_CKPT)/drawer --config tiny --no-progress
+	@# Both resume or do nothing when already finished.
+	$(PYTHON) -m jvf.data generate --env drawer --episodes 4 --shard-episodes 2 --batch 2 --steps 5 --image-size 16 \
+		--seed 3 --source mix --no-progress --out $(SOAK_CKPT)/data
+	$(PYTHON) -m jvf.pipeline --env drawer --data $(SOAK_CKPT)/data --out $(SOAK_CKPT)/drawer --config tiny --no-progress
 	$(PYTHON) -m experiments.soak --ckpt $(SOAK_CKPT)/drawer --steps 2000 --K 4 --execute 4 --episode-steps 6 \
 		--out experiments/results/soak_cpu.json
 

@@ -30,6 +30,11 @@ def rss_mb() -> float:
     return float("nan")
 
 
+def _compiled(runner) -> dict[str, int]:
+    """Programs compiled so far by the runner's jitted reset and MPC step."""
+    return {"reset": runner._reset._cache_size(), "mpc_step": runner._step._cache_size()}
+
+
 def soak(ckpt: str, env_name: str = "drawer", *, steps: int, K: int = 4, execute: int = 2,
          episode_steps: int | None = None, log_dir: str | None = None, runner=None, verbose: bool = True) -> dict:
     """Run ``steps`` MPC steps, episode after episode, on one Runner (built here unless given). -> the report."""
@@ -60,6 +65,8 @@ def soak(ckpt: str, env_name: str = "drawer", *, steps: int, K: int = 4, execute
         env_steps += n
         if episodes:  # the first episode includes compilation
             step_s.extend(res["iteration_seconds"])
+        else:
+            compiled_after_first = _compiled(runner)
         episodes += 1
         rss.append(rss_mb())
         if verbose:
@@ -69,6 +76,9 @@ def soak(ckpt: str, env_name: str = "drawer", *, steps: int, K: int = 4, execute
     return {"mpc_steps": mpc_steps, "env_steps": env_steps, "episodes": episodes,
             "rss_mb_after_warmup": warm, "rss_mb_end": rss[-1], "rss_mb_max": max(rss),
             "rss_growth": max(rss) / warm - 1.0, "mpc_programs_compiled": runner._step._cache_size(),
+            "compiled_after_first_episode": compiled_after_first, "compiled_at_end": _compiled(runner),
+            "recompilations_after_first_episode": sum(_compiled(runner).values())
+            - sum(compiled_after_first.values()),
             "logs_complete": bool(complete), "log_dir": log_dir, "K": int(getattr(runner.agent.planner_cfg, "K", K)),
             "planner": runner.agent.name, "execute": execute, "seconds": time.perf_counter() - t_start,
             "mpc_step_ms_median_after_warmup": float(np.median(step_s) * 1e3) if step_s else None}

@@ -440,6 +440,16 @@ def _png(image: Any, image_size: list[int] | None, where: str) -> bytes:
 
 
 @functools.lru_cache(maxsize=1)
+@functools.lru_cache(maxsize=1)
+def _mcap_version() -> str:
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version("mcap")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover
+        return "?"
+
+
 def _git_rev() -> str | None:
     here = Path(__file__).resolve().parent
     try:
@@ -547,6 +557,7 @@ class EpisodeLogWriter:
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
 
+        mcap_version = _mcap_version()  # before the file exists: the header follows its creation at once
         self.path.parent.mkdir(parents=True, exist_ok=True)
         flags = os.O_WRONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0) | (os.O_TRUNC if force else os.O_EXCL)
         try:
@@ -560,12 +571,6 @@ class EpisodeLogWriter:
         try:
             self._mcap = Writer(self._file, chunk_size=int(chunk_size), compression=CompressionType.ZSTD,
                                 enable_crcs=True, enable_data_crcs=True)
-            import importlib.metadata
-
-            try:
-                mcap_version = importlib.metadata.version("mcap")
-            except importlib.metadata.PackageNotFoundError:  # pragma: no cover
-                mcap_version = "?"
             self._mcap.start(profile="", library=f"jvf/{self.info.get('jvf_version')} mcap-python/{mcap_version}")
             self._closed = False
             self._write("/episode", 0, _dumps(self.info, "/episode"))

@@ -705,7 +705,10 @@ def config_mismatch(stored: dict | None, cfg: PipelineConfig) -> list[str]:
     now = checkpoint.config_to_json(cfg)
     if not isinstance(stored, dict) or stored.get("type") != now["type"]:
         return ["type"]
-    old = {**FIELDS_ADDED_LATER, **stored.get("fields", {})}
+    fields = stored.get("fields", {})
+    old = {**FIELDS_ADDED_LATER, **fields}
+    if "td_cql_margin" not in fields and old["value_objective"] == "td":
+        old["td_cql_margin"] = None  # td stages trained before the margin existed used the unbounded CQL penalty
     names = sorted(set(old) | set(now["fields"]))
     return [n for n in names if old.get(n, "<missing>") != now["fields"].get(n, "<missing>")]
 
@@ -782,12 +785,15 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
             checkpoint.save(str(out / stage), metrics["steps_done"], jax.device_get(params), STAGE_CFG[stage][1](cfg),
                             metrics=metrics)
             checkpoint.atomic_write(str(out / stage / "train_log.json"), json.dumps(log, indent=1).encode())
-            train.save_loss_plot(log, str(out / stage / "loss.png"), title=f"{env} {stage} ({cfg.name})")
             resume.clear()  # the final checkpoint is written; the optimiser state is not shipped
             manifest["stages"][stage] = {
                 "metrics": metrics, "git_revision": revision, "command": command or " ".join(sys.argv),
                 "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
             _write_manifest(out, manifest)
+            try:  # cosmetic: a failed plot never leaves the stage half-recorded
+                train.save_loss_plot(log, str(out / stage / "loss.png"), title=f"{env} {stage} ({cfg.name})")
+            except Exception as e:  # noqa: BLE001
+                print(f"[jvf] {stage}: warning: the loss plot was not written ({e})", file=sys.stderr, flush=True)
             print(f"[jvf] {stage}: done in {metrics['seconds']:.1f} s, final "
                   + ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if k not in ("seconds", "steps")), flush=True)
         if stage == "encoder" and stage_done(out, stage):
@@ -837,4 +843,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    import jvf
+
+    jvf.enable_compilation_cache()
     raise SystemExit(main())

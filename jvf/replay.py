@@ -304,4 +304,7 @@ def main(argv: Sequence[str] | None = None, *, make_env: Callable[..., Any] | No
 
 
 if __name__ == "__main__":
+    import jvf
+
+    jvf.enable_compilation_cache()
     sys.exit(main())

@@ -192,7 +192,8 @@ def init_world_model_state(key: Array, wm_cfg: wm.WorldModelConfig, opt_cfg: Opt
 init_world_model_state_jit = jax.jit(init_world_model_state, static_argnums=(1, 2))  # one compile per config
 
 
-NOT_LOSSES = ("step", "lr", "grad_norm", "seconds", "pos_rate", "tau_mean", "mask_frac", "target_sq")
+NOT_LOSSES = ("step", "lr", "grad_norm", "seconds", "pos_rate", "tau_mean", "mask_frac", "target_sq", "valid_pairs",
+              "v_target_mean", "cql_gap")
 
 
 def save_loss_plot(history: list[dict], path: str, keys=None, title: str | None = None):
@@ -262,7 +263,7 @@ def train_world_model(wm_cfg: wm.WorldModelConfig, opt_cfg: OptimConfig, batches
             history.append({"step": s, **{k: float(v) for k, v in m.items()}})
         pending.clear()
         checkpoint.atomic_write(metrics_path, json.dumps(history, indent=1).encode())
-        save_loss_plot(history, os.path.join(out_dir, "loss.png"))
+        save_loss_plot(history, os.path.join(out_dir, "loss.png"), keys=("loss", "tf_loss", "rollout_loss"))
 
     it = iter(batches)
     bar = tqdm(range(start, num_steps), initial=start, total=num_steps, disable=not progress, desc="world model")

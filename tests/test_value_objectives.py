@@ -39,7 +39,6 @@ def test_objective_trains_the_value_stage(tiny_run, tmp_path, objective):
     assert m["steps_done"] == 4 and all(np.isfinite(v) for v in m.values()), m
     want = {"rank": {"v_rank", "valid_pairs"}, "td": {"reward", "v_td", "q_td", "cql", "v_target_mean"}}[objective]
     assert want <= set(m) and "bce" not in m
-    assert objective != "td" or m["cql"] >= 0.0  # the hinged conservative penalty
     assert man["configs"]["fields"]["value_objective"] == objective
     assert set(man["stages"]) == {"value"}
     params, _ = pipeline.load_stage(dst, "value", c.value)
@@ -150,6 +149,31 @@ def test_v_td_target_and_loss_by_hand():
             np.testing.assert_allclose(out["v"][:, b, k], v[:, b, k], rtol=1e-5, atol=1e-6)
             ce.append(-(tgt * np.log(sig(v[:, b, k])) + (1 - tgt) * np.log(1 - sig(v[:, b, k]))))
     np.testing.assert_allclose(out["v_td"], np.mean(ce), rtol=1e-5)
-    # The target is gradient-stopped: the r head (seen only inside the target) gets no gradient.
+    # The target is gradient-stopped: the r head (seen only inside the target) gets no gradient, and the gradient
+    # equals that of the same cross-entropy with the target fed in as a constant (V's own bootstrap term included).
     assert all(not np.abs(np.asarray(x)).sum() for x in jax.tree_util.tree_leaves(grads["reward"]))
     assert any(np.abs(np.asarray(x)).sum() for x in jax.tree_util.tree_leaves(grads["value"]))
+    tgt_c = jnp.asarray(out["target"])  # [B, K]
+
+    def ce_const(p):
+        vb = jax.vmap(jax.vmap(lambda x, c: V.value(p, cfg, x, c), (0, None)), (0, 0))(xs[:, :K], batch["c"])
+        lv = jnp.moveaxis(vb, -1, 0)  # [E, B, K]
+        return jnp.mean(-(tgt_c * jax.nn.log_sigmoid(lv) + (1 - tgt_c) * jax.nn.log_sigmoid(-lv)))
+
+    g_ref = jax.device_get(jax.jit(jax.grad(ce_const))(params))
+    for a, b in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(g_ref)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-7)
+
+
+def test_manifests_from_before_the_td_margin_read_as_they_were_trained():
+    """A manifest written before a field existed reads as the value it implies: bce_rank for the objective; for td,
+    the unbounded CQL penalty (no margin), so a td run from before the hinge is never reused as a hinged one."""
+    from jvf import checkpoint
+
+    for objective, want in (("bce_rank", []), ("td", ["td_cql_margin"])):
+        cfg = dataclasses.replace(pipeline.get_config("tiny"), value_objective=objective)
+        stored = checkpoint.config_to_json(cfg)
+        stored["fields"].pop("td_cql_margin")
+        if objective == "bce_rank":
+            stored["fields"].pop("value_objective")
+        assert pipeline.config_mismatch(stored, cfg) == want

@@ -1,7 +1,11 @@
 """SIGKILL ``python -m jvf.data generate`` at random points inside three different shards; every kill leaves the
-listed shards valid (checksums verified), nothing half-written is listed, every MCAP episode log it was writing reads
-back up to its last complete chunk, and the resumed runs end with shards that are bit-identical to an uninterrupted
-generation and with every episode log complete.
+listed shards valid (checksums verified), nothing half-written is listed, every MCAP episode log on disk reads back
+(whole, or up to its last complete chunk with the damage named), and the resumed runs end with shards that are
+bit-identical to an uninterrupted generation and with every episode log complete.
+
+Each run is killed a random fraction (0.05-0.7) of one shard's generation time after it listed a new shard, so the
+kill lands inside the next shard's simulation, checksums, log or file writes. Logs take milliseconds of a shard's
+seconds, so a kill rarely cuts one; cutting logs at every byte offset is fuzzed in tests/test_logs.py.
 
 The subprocesses run the same tiny generation program (batch 2, 5 steps, 16 px) as tests/test_data.py and the
 in-process reference below, so the persistent compilation cache serves all of them after one compile.
@@ -60,6 +64,9 @@ def _check_logs(log_dir: Path, complete: bool) -> list[str]:
 
     notes = []
     for f in sorted(log_dir.glob("*.mcap")) if log_dir.exists() else []:
+        if not complete and f.stat().st_size < len(logs.MCAP_MAGIC):
+            notes.append(f"{f.name}: cut before its header")  # killed between creating the file and its header
+            continue
         ep = logs.read_log(f)
         if ep.error is None:
             assert ep.info["source"] == "data"
@@ -72,26 +79,26 @@ def _check_logs(log_dir: Path, complete: bool) -> list[str]:
     return notes
 
 
-def _run_until(out: Path, shards_listed: int, delay: float, timeout: float = 300.0) -> bool:
-    """Start generation; once the manifest lists ``shards_listed`` shards, wait ``delay`` s (so the kill lands at a
-    random point of the next shard's simulation or write) and SIGKILL it. -> killed (False: it finished first)."""
-    p = subprocess.Popen(_cmd(out), env=_env(), stdout=subprocess.DEVNULL,
-                         stderr=subprocess.PIPE)
+def _kill_after_next_shard(out: Path, delay: float, stderr: Path, timeout: float = 300.0) -> tuple[int, int]:
+    """Start generation; once it has listed one more shard than at its start, wait ``delay`` s and SIGKILL it.
+    -> (shards listed when the delay began, shards listed after the kill)."""
+    start = _listed(out)
+    with open(stderr, "wb") as err:
+        p = subprocess.Popen(_cmd(out), env=_env(), stdout=subprocess.DEVNULL, stderr=err)
     t0 = time.time()
     try:
         while time.time() - t0 < timeout:
-            if p.poll() is not None:
-                assert p.returncode == 0, p.stderr.read().decode()[-2000:]
-                return False
-            if _listed(out) >= shards_listed:
+            assert p.poll() is None, f"generation ended (rc={p.returncode}) before the kill: " + \
+                stderr.read_text(errors="replace")[-2000:]
+            n = _listed(out)
+            if n > start:
                 time.sleep(delay)
-                if p.poll() is not None:
-                    return False
+                assert p.poll() is None, f"generation ended (rc={p.returncode}) during the delay"
                 p.send_signal(signal.SIGKILL)
                 p.wait()
-                return True
+                return n, _listed(out)
             time.sleep(0.01)
-        raise AssertionError(f"generation never listed {shards_listed} shards in {timeout} s")
+        raise AssertionError(f"generation listed no new shard in {timeout} s")
     finally:
         if p.poll() is None:
             p.kill()
@@ -100,35 +107,46 @@ def _run_until(out: Path, shards_listed: int, delay: float, timeout: float = 300
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
+    """The uninterrupted dataset's file digests, and the steady-state seconds per shard (commit to commit)."""
     root = tmp_path_factory.mktemp("killdata") / "ref"
     print("\n[jvf tests] compiling the data generation program (once per session)...", flush=True)
-    data.generate(CFG, root, progress=False, command=["test"])
-    return _digest(root)
+    stamps, real = [], data._commit_shard
+
+    def timed(*a, **k):
+        out = real(*a, **k)
+        stamps.append(time.perf_counter())
+        return out
+
+    data._commit_shard = timed
+    try:
+        data.generate(CFG, root, progress=False, command=["test"])
+    finally:
+        data._commit_shard = real
+    return _digest(root), float(np.median(np.diff(stamps)))
 
 
 def test_sigkill_inside_three_shards_then_resume(reference, tmp_path):
+    digest, shard_s = reference
     out = tmp_path / "killed"
     rng = np.random.default_rng(0)
-    kills = []
-    for listed in (1, 2, 3):  # kill inside shard 1's, 2's and 3's generation (after `listed` shards are complete)
+    kills, notes = [], []
+    for run in range(3):
         before = _listed(out)
-        delay = float(rng.uniform(0.0, 4.0))  # a shard takes about 6 s here: simulation, checksums, writes
-        killed = _run_until(out, listed, delay)
-        kills.append((listed, round(delay, 3), killed))
-        print(f"[kill-data] {time.strftime('%T')} listed>={listed} delay {delay:.2f}s killed={killed}", flush=True)
-        n = _listed(out)
-        assert n >= before  # a kill never un-lists a completed shard
-        if n:
-            ds = Dataset(out, verify=True)  # every listed shard's checksums, dtypes and shapes
-            assert len(ds) == 2 * n
-            assert all(reference[k] == v for k, v in _digest(out).items()
-                       if k.split("/")[0] in {s["name"] for s in ds.manifest["shards"]})
-        _check_logs(tmp_path / "logs", complete=False)
-    assert any(k for _, _, k in kills), f"no run was killed before it finished: {kills}"
+        delay = float(rng.uniform(0.05, 0.7)) * shard_s
+        at, after = _kill_after_next_shard(out, delay, tmp_path / f"stderr{run}.txt")
+        kills.append({"listed_at_trigger": at, "delay_s": round(delay, 3), "listed_after_kill": after})
+        print(f"[kill-data] run {run}: {kills[-1]} (shard takes {shard_s:.2f} s)", flush=True)
+        assert before <= at <= after < CFG.num_shards  # never un-lists a shard; killed before generation ended
+        ds = Dataset(out, verify=True)  # every listed shard's checksums, dtypes and shapes
+        assert len(ds) == 2 * after
+        listed = {s["name"] for s in ds.manifest["shards"]}
+        assert all(digest[k] == v for k, v in _digest(out).items() if k.split("/")[0] in listed)
+        notes += _check_logs(tmp_path / "logs", complete=False)
+    print(f"[kill-data] logs cut by a kill and recovered: {notes}", flush=True)
     r = subprocess.run(_cmd(out), env=_env(), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads(r.stdout.strip().splitlines()[-1])["complete"]
-    assert _digest(out) == reference  # bit-identical to the uninterrupted run
+    assert _digest(out) == digest  # bit-identical to the uninterrupted run
     assert not list(out.glob(".tmp-*"))
     assert len(Dataset(out, verify=True)) == CFG.episodes
     assert len(list((tmp_path / "logs").glob("*.mcap"))) == CFG.episodes

@@ -2,8 +2,8 @@
 one (CPU), with the same step count, and no half-written file is ever listed.
 
 Each run is a real subprocess (``python -m jvf.pipeline``, tiny config) killed with SIGKILL once the world-model stage
-and then the value stage have written a chosen mid-stage checkpoint. Data generation's kill-recovery is covered by
-tests/test_data.py (a kill simulated between the shard write and the manifest update, and inside a shard write).
+and then the value stage have written a chosen mid-stage checkpoint. Data generation is killed the same way in
+test_kill_data.py (tests/test_data.py adds simulated kills between the shard write and the manifest update).
 """
 from __future__ import annotations
 

@@ -16,8 +16,9 @@ STEPS = int(os.environ.get("JVF_SOAK_STEPS", "60"))
 
 def test_soak(tiny_runner, tmp_path):
     r = soak("", steps=STEPS, runner=tiny_runner, log_dir=str(tmp_path / "logs"), verbose=False)
-    assert r["mpc_steps"] >= STEPS and r["episodes"] >= STEPS // 2  # 6-step episodes, 4 actions per plan: 2 each
-    assert r["mpc_programs_compiled"] == 1  # zero recompilations after the first step
+    assert r["env_steps"] == 6 * r["episodes"] and r["mpc_steps"] == 2 * r["episodes"]  # 6 steps, 4 per plan
+    assert r["recompilations_after_first_episode"] == 0  # neither reset nor the MPC step compiles again
+    assert r["compiled_at_end"] == {"reset": 1, "mpc_step": 1}
     assert r["rss_growth"] < 0.10, r
     assert r["logs_complete"]
     assert len(list((tmp_path / "logs").iterdir())) == r["episodes"]
