@@ -52,14 +52,9 @@ def main(argv=None) -> int:
     digest = hashlib.sha256(json.dumps(ds.manifest["shards"], sort_keys=True).encode()).hexdigest()
     if man.get("data_digest") != digest:
         raise SystemExit(f"rq3: {args.data} is not the dataset {ckpt} was trained on")
-    if args.text_table:
-        from jvf.language import TextTable
+    from jvf.language import embedder
 
-        embed = TextTable(args.text_table).embed
-    else:
-        from jvf.language import default_encoder
-
-        embed = default_encoder().embed
+    embed = embedder(args.text_table)
     train_eps, held_eps = pipeline.split_episodes(len(ds), cfg.heldout_fraction)
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder", cfg.encoder)
     held = pipeline.load_device_data(ds, held_eps, embed)

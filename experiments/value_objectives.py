@@ -169,14 +169,9 @@ def main(argv=None) -> int:
     # Held-out episodes exactly as jvf.evaluate picks them.
     frac = float(src["configs"]["fields"]["heldout_fraction"])
     _, held_eps = pipeline.split_episodes(len(ds), frac)
-    if args.text_table:
-        from jvf.language import TextTable
+    from jvf.language import embedder
 
-        embed = TextTable(args.text_table).embed
-    else:
-        from jvf.language import default_encoder
-
-        embed = default_encoder().embed
+    embed = embedder(args.text_table)
     held = pipeline.load_device_data(ds, held_eps, embed)
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
     wm_params, wcfg = pipeline.load_stage(ckpt, "world_model")

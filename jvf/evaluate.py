@@ -266,14 +266,9 @@ def evaluate(ckpt: str, data_dir: str, *, text_table: str | None = None, what=("
     train_eps, held_eps = pipeline.split_episodes(len(ds), frac)
     if len(held_eps) == 0:
         raise pipeline.PipelineError("the dataset has no held-out episodes")
-    if text_table:
-        from jvf.language import TextTable
+    from jvf.language import embedder
 
-        embed = TextTable(text_table).embed
-    else:
-        from jvf.language import default_encoder
-
-        embed = default_encoder().embed
+    embed = embedder(text_table)
     held = pipeline.load_device_data(ds, held_eps, embed)
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
     out: dict = {"ckpt": ckpt, "data": data_dir, "heldout_episodes": int(len(held_eps))}

@@ -44,7 +44,7 @@ import os
 import unicodedata
 import warnings
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -423,6 +423,11 @@ class TextTable:
         if not texts:
             return np.zeros((0, EMBED_DIM), np.float32)
         return self._vecs[[self._index[t] for t in texts]].copy()
+
+
+def embedder(text_table: str | Path | None = None) -> Callable[[Sequence[str]], np.ndarray]:
+    """texts -> [B, 384] f32: looked up in ``text_table`` (``TextTable``) when given, else the live MiniLM encoder."""
+    return TextTable(text_table).embed if text_table else default_encoder().embed
 
 
 def build_text_table(path: str | Path, encoder: TextEncoder | None = None) -> int:

@@ -39,12 +39,11 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from jvf import checkpoint
 from jvf import encoder as enc
@@ -465,9 +464,6 @@ def value_loss_fn(cfg: PipelineConfig):
                 loss = reward + v_td + td + cql_weight * cql. V never sees a success label: it learns only through
                 r and its own bootstrap.
     """
-    if cfg.value_objective not in VALUE_OBJECTIVES:
-        raise PipelineError(f"unknown value objective {cfg.value_objective!r}; choose one of "
-                            f"{', '.join(VALUE_OBJECTIVES)}")
     vcfg, objective, B = cfg.value, cfg.value_objective, cfg.value_train.batch
 
     def loss_fn(params, batch, key):
@@ -738,14 +734,9 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
         raise PipelineError(f"dataset frames are {ds.image_size}px but config {cfg.name!r} expects "
                             f"{cfg.encoder.image_size}px; regenerate with --image-size {cfg.encoder.image_size}")
     train_eps, held_eps = split_episodes(len(ds), cfg.heldout_fraction)
-    if text_table:
-        from jvf.language import TextTable
+    from jvf.language import embedder
 
-        embed = TextTable(text_table).embed
-    else:
-        from jvf.language import default_encoder
-
-        embed = default_encoder().embed
+    embed = embedder(text_table)
     print(f"[jvf] loading {len(train_eps)} training episodes of {str(data_dir)!r} onto {jax.devices()[0]}", flush=True)
     data = load_device_data(ds, train_eps, embed)
 

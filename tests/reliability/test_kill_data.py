@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -23,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from subprocess_env import subprocess_env
 
 from jvf import data
 from jvf.data import Dataset, GenerateConfig
@@ -43,14 +43,6 @@ def _listed(root: Path) -> int:
         return len(json.loads((root / "manifest.json").read_text())["shards"])
     except (FileNotFoundError, json.JSONDecodeError, KeyError):
         return 0  # not written yet (the manifest itself is replaced atomically, so never half-read)
-
-
-def _env():
-    env = dict(os.environ)
-    env.setdefault("JAX_PLATFORMS", "cpu")
-    env["JAX_COMPILATION_CACHE_DIR"] = os.environ.get("JAX_COMPILATION_CACHE_DIR",
-                                                      os.path.expanduser("~/.cache/jvf/jax"))
-    return env
 
 
 def _cmd(out: Path) -> list[str]:
@@ -84,7 +76,7 @@ def _kill_after_next_shard(out: Path, delay: float, stderr: Path, timeout: float
     -> (shards listed when the delay began, shards listed after the kill)."""
     start = _listed(out)
     with open(stderr, "wb") as err:
-        p = subprocess.Popen(_cmd(out), env=_env(), stdout=subprocess.DEVNULL, stderr=err)
+        p = subprocess.Popen(_cmd(out), env=subprocess_env(), stdout=subprocess.DEVNULL, stderr=err)
     t0 = time.time()
     try:
         while time.time() - t0 < timeout:
@@ -143,7 +135,7 @@ def test_sigkill_inside_three_shards_then_resume(reference, tmp_path):
         assert all(digest[k] == v for k, v in _digest(out).items() if k.split("/")[0] in listed)
         notes += _check_logs(tmp_path / "logs", complete=False)
     print(f"[kill-data] logs cut by a kill and recovered: {notes}", flush=True)
-    r = subprocess.run(_cmd(out), env=_env(), capture_output=True, text=True, timeout=300)
+    r = subprocess.run(_cmd(out), env=subprocess_env(), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads(r.stdout.strip().splitlines()[-1])["complete"]
     assert _digest(out) == digest  # bit-identical to the uninterrupted run

@@ -8,7 +8,6 @@ test_kill_data.py (tests/test_data.py adds simulated kills between the shard wri
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -17,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from subprocess_env import subprocess_env
 from synth_data import synthetic
 
 from jvf import checkpoint, pipeline
@@ -31,15 +31,6 @@ def _cmd(data: Path, out: Path):
     return [sys.executable, "-m", "jvf.pipeline", "--data", str(data), "--out", str(out), *ARGS]
 
 
-def _env():
-    env = dict(os.environ)
-    env.setdefault("JAX_PLATFORMS", "cpu")
-    # The in-run caching of compiled programs is what makes these subprocesses quick; the key is the program.
-    env["JAX_COMPILATION_CACHE_DIR"] = os.environ.get("JAX_COMPILATION_CACHE_DIR",
-                                                      os.path.expanduser("~/.cache/jvf/jax"))
-    return env
-
-
 def _latest_mid(out: Path, stage: str) -> int:
     d = out / stage / pipeline.TRAIN_STATE
     return checkpoint.latest_step(str(d)) or 0 if d.exists() else 0
@@ -47,7 +38,7 @@ def _latest_mid(out: Path, stage: str) -> int:
 
 def _kill_at(data: Path, out: Path, stage: str, at_step: int, timeout: float = 240.0) -> bool:
     """Start the pipeline, SIGKILL it once ``stage`` has a mid-stage checkpoint at >= at_step. -> killed?"""
-    p = subprocess.Popen(_cmd(data, out), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    p = subprocess.Popen(_cmd(data, out), env=subprocess_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.time()
     try:
         while time.time() - t0 < timeout:
@@ -77,7 +68,7 @@ def reference(tmp_path_factory):
     root = tmp_path_factory.mktemp("killres")
     data = synthetic(root / "data", T=10, E=4, shards=2, hw=16, env="drawer")
     out = root / "ref" / "drawer"
-    r = subprocess.run(_cmd(data, out), env=_env(), capture_output=True, text=True, timeout=600)
+    r = subprocess.run(_cmd(data, out), env=subprocess_env(), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     return data, out
 
@@ -88,7 +79,7 @@ def test_sigkill_then_resume_is_bit_identical(reference, tmp_path, wm_at, value_
     out = tmp_path / "drawer"
     killed = [_kill_at(data, out, "world_model", wm_at), _kill_at(data, out, "value", value_at)]
     # After each kill every listed checkpoint is complete: loading checks sizes and SHA-256 of every file.
-    r = subprocess.run(_cmd(data, out), env=_env(), capture_output=True, text=True, timeout=600)
+    r = subprocess.run(_cmd(data, out), env=subprocess_env(), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert any(killed), "no run was killed: the kill points were never reached"
     for stage in ("world_model", "value"):
