@@ -32,6 +32,19 @@ def _arm_name(rollout_loss: bool) -> str:
     return "teacher_forcing+rollout" if rollout_loss else "teacher_forcing_only"
 
 
+def link_agent_dir(ckpt: Path, world_model_dir: Path, dst: Path) -> Path:
+    """A checkpoint dir for ``experiments.closed_loop --ckpt``: the encoder, prior and value of ``ckpt`` (symlinks)
+    with another world model. -> dst."""
+    dst.mkdir(parents=True, exist_ok=True)
+    for stage, src in (("encoder", ckpt / "encoder"), ("prior", ckpt / "prior"), ("value", ckpt / "value"),
+                       ("world_model", world_model_dir)):
+        link = dst / stage
+        if link.is_symlink():
+            link.unlink()
+        link.symlink_to(src.resolve(), target_is_directory=True)
+    return dst
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.rq3_rollout_loss", description=__doc__.split("\n")[0])
     ap.add_argument("--ckpt", required=True, help="a jvf.pipeline output dir with encoder and world_model stages")
@@ -80,6 +93,9 @@ def main(argv=None) -> int:
     arms[_arm_name(other_cfg.wm.rollout_loss)] = (params, other_cfg.wm, {"source": str(other_dir),
                                                                          **(meta.get("metrics") or {})})
 
+    agent_dir = link_agent_dir(ckpt, other_dir, Path(args.work) / f"ckpt_{_arm_name(other_cfg.wm.rollout_loss)}"
+                               / man["env"])
+    print(f"[rq3] closed loop with the other world model: python -m experiments.closed_loop --ckpt {agent_dir} ...")
     results = {}
     for name, (p, wcfg, info) in sorted(arms.items()):
         t0 = time.time()
