@@ -1,0 +1,50 @@
+"""Every shipped checkpoint directory (``checkpoints/<env>/``) is complete, loads against the config its manifest
+names, and carries its provenance: the data and training commands, git revisions, per-stage metrics and the offline
+evaluation. No jit: the params are read and their shapes checked against the config's init."""
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jvf import checkpoint, pipeline
+from jvf import encoder, flow, value, world_model
+
+INIT = {"encoder": encoder.init, "world_model": world_model.init, "prior": flow.init, "value": value.init}
+
+ROOT = Path(__file__).resolve().parents[1] / "checkpoints"
+SHIPPED = sorted(p.parent.name for p in ROOT.glob(f"*/{pipeline.MANIFEST}"))
+REV = re.compile(r"^[0-9a-f]{40}$")
+
+
+def test_drawer_is_shipped():
+    assert "drawer" in SHIPPED, SHIPPED  # `python -m jvf.plan --env drawer` relies on it
+
+
+@pytest.mark.parametrize("env", SHIPPED)
+def test_shipped_manifest_and_stages(env):
+    d = ROOT / env
+    man = json.loads((d / pipeline.MANIFEST).read_text())
+    assert man["env"] == env and man["format"] == "jvf.pipeline/1"
+    cfg = pipeline.get_config(man["config"])
+    assert pipeline.config_mismatch(man["configs"], cfg) == [], "manifest configs differ from the named config"
+    assert man["data_command"][:4] == ["python", "-m", "jvf.data", "generate"] and env in man["data_command"]
+    assert REV.match(man["data_git_revision"]) and man["data_counts"]["episodes"] > 0
+    for stage in pipeline.STAGES:
+        rec = man["stages"][stage]
+        assert REV.match(rec["git_revision"]) and rec["command"].startswith("python -m jvf.pipeline")
+        assert f"--env {env}" in rec["command"]
+        assert rec["metrics"]["steps_done"] > 0 and all(np.isfinite(v) for v in rec["metrics"].values()
+                                                        if isinstance(v, (int, float)))
+        expected = pipeline.STAGE_CFG[stage][1](cfg)
+        params, got = pipeline.load_stage(d, stage, expected)  # raises CheckpointError naming any config mismatch
+        assert got == expected
+        like = jax.eval_shape(lambda k: INIT[stage](k, expected), jax.random.key(0))  # shapes only, no compute
+        checkpoint.load(str(d / stage), cfg_cls=pipeline.STAGE_CFG[stage][0], like=like)  # tree, shapes, dtypes
+        assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(params)), stage
+    ev = man["evaluation"]
+    assert ev["provenance"]["git_revision"] and {"world_model", "probe", "value", "prior"} <= set(ev)
