@@ -94,8 +94,9 @@ def main(argv=None):
         r = bench_render(renderer, env, b, 5, args.render_chunk)
         print(f"[bench_env] B={b} render only: {r['frames_per_s']:.0f} frames/s", flush=True)
         rows.append(dict(r, kind="render_only"))
-    write_json(args.out, {"provenance": provenance(), "image_size": args.size,
-                          "substeps_per_control_step": env.n_substeps, "results": rows})
+        # after every batch size: a run stopped by its time limit keeps the batch sizes it finished
+        write_json(args.out, {"provenance": provenance(), "image_size": args.size,
+                              "substeps_per_control_step": env.n_substeps, "results": rows})
 
 
 if __name__ == "__main__":

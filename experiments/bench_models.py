@@ -119,7 +119,9 @@ def bench_prior(cfg, params, *, iters=10) -> dict:
     return out
 
 
-def bench_plan(cfg, models_params, *, Ks=(16, 64, 256), iters=5) -> dict:
+def bench_plan(cfg, models_params, *, Ks=(16, 64, 256), iters=5, on_result=None) -> dict:
+    """Per-step planning latency of each planner and K; a setting that fails (out of memory) is recorded as an
+    error and the rest still run. on_result(partial) is called after each setting, so a killed run keeps them."""
     from jvf import mpc
 
     out = {}
@@ -144,9 +146,16 @@ def bench_plan(cfg, models_params, *, Ks=(16, 64, 256), iters=5) -> dict:
             chunk, _, info = plan_fn(models, pstate, {"z": z, "s": s}, c, key)
             return chunk, info["chosen_score"]
 
-        dt, comp = _time(step, models, frozen, frame, s, c, jax.random.key(0), iters=iters)
-        out[f"{planner}_K{K}" + ("_it10" if planner == "cem" else "")] = {"ms_per_step": 1e3 * dt, "compile_s": comp,
-                                                                          "H": cfg.flow.H}
+        name = f"{planner}_K{K}" + ("_it10" if planner == "cem" else "")
+        try:
+            dt, comp = _time(step, models, frozen, frame, s, c, jax.random.key(0), iters=iters)
+        except jax.errors.JaxRuntimeError as e:  # e.g. guided K=256 at the default config: out of device memory
+            out[name] = {"error": str(e).splitlines()[0][:300], "H": cfg.flow.H}
+            print(f"[jvf] bench: {name} failed: {out[name]['error']}", flush=True)
+            continue
+        out[name] = {"ms_per_step": 1e3 * dt, "compile_s": comp, "H": cfg.flow.H}
+        if on_result is not None:
+            on_result(out)
     return out
 
 
@@ -163,17 +172,19 @@ def main(argv=None) -> int:
     params = _models(cfg, args.ckpt)
     res: dict = {"provenance": provenance(), "config": args.config, "ckpt": args.ckpt}
     what = args.what.split(",")
+    out = args.out or f"experiments/results/bench_models_{jax.default_backend()}.json"
     if "wm" in what:
         print("[jvf] bench: world model (training step, rollout)", flush=True)
         res["world_model"] = bench_wm(cfg, params["world_model"], iters=args.iters)
+        write_json(out, res)  # after every section: a run killed by its time limit keeps what it measured
     if "prior" in what:
         print("[jvf] bench: flow prior sampling", flush=True)
         res["prior"] = bench_prior(cfg, params["prior"], iters=args.iters)
+        write_json(out, res)
     if "plan" in what:
         print("[jvf] bench: planners (per-step latency)", flush=True)
         res["plan"] = bench_plan(cfg, params, Ks=tuple(int(k) for k in args.Ks.split(",")),
-                                 iters=max(3, args.iters // 2))
-    out = args.out or f"experiments/results/bench_models_{jax.default_backend()}.json"
+                                 iters=max(3, args.iters // 2), on_result=lambda r: write_json(out, {**res, "plan": r}))
     write_json(out, res)
     return 0
 
