@@ -133,7 +133,10 @@ def bench_plan(cfg, models_params, *, Ks=(16, 64, 256), iters=5, on_result=None)
     c = c / jnp.linalg.norm(c)
     frame = jnp.zeros((cfg.encoder.image_size, cfg.encoder.image_size, 3), jnp.uint8)
     s = jnp.zeros((7,), jnp.float32)
-    settings = [(p, K, {}) for p in ("select", "guided", "cem") for K in Ks]
+    # guided above K=64 runs in groups of 64 candidates (GuidedConfig.candidate_batch): one vmap of K=256 at the
+    # default config asks for 63 GiB on an H100
+    settings = [(p, K, {"candidate_batch": 64} if (p == "guided" and K > 64) else {})
+                for p in ("select", "guided", "cem") for K in Ks]
     settings.append(("cem", 800, {"iterations": 10}))  # V-JEPA 2-AC's CEM: 800 samples x 10 iterations
     for planner, K, kw in settings:
         pcfg = mpc.planner_config(planner, cfg.flow.H, K=K, **kw)
@@ -146,7 +149,8 @@ def bench_plan(cfg, models_params, *, Ks=(16, 64, 256), iters=5, on_result=None)
             chunk, _, info = plan_fn(models, pstate, {"z": z, "s": s}, c, key)
             return chunk, info["chosen_score"]
 
-        name = f"{planner}_K{K}" + ("_it10" if planner == "cem" else "")
+        name = f"{planner}_K{K}" + ("_it10" if planner == "cem" else "") + (
+            f"_batch{kw['candidate_batch']}" if "candidate_batch" in kw else "")
         try:
             dt, comp = _time(step, models, frozen, frame, s, c, jax.random.key(0), iters=iters)
         except jax.errors.JaxRuntimeError as e:  # e.g. guided K=256 at the default config: out of device memory

@@ -62,12 +62,14 @@ class Agent:
 
 
 def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, guidance: float = 1.0,
-                   objective: str = "terminal"):
-    """The default config of each planner at horizon H (CEM: V-JEPA 2-AC's scheme with the value objective)."""
+                   objective: str = "terminal", candidate_batch: int | None = None):
+    """The default config of each planner at horizon H (CEM: V-JEPA 2-AC's scheme with the value objective).
+    candidate_batch: guided only, candidates guided at once (memory bound; see GuidedConfig)."""
     if planner == "select":
         return planners.SelectConfig(K=K, H=H, objective=objective)
     if planner == "guided":
-        return planners.GuidedConfig(K=K, H=H, alpha_schedule=float(guidance), objective=objective)
+        return planners.GuidedConfig(K=K, H=H, alpha_schedule=float(guidance), objective=objective,
+                                     candidate_batch=candidate_batch)
     if planner == "cem":
         return planners.CEMConfig(K=K, H=H, iterations=iterations, elites=max(1, K // 8), objective=objective)
     raise AgentError(f"unknown planner {planner!r}; choose one of {', '.join(PLANNERS)}")

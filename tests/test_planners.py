@@ -5,6 +5,9 @@ A sum_t u_t[:2] = target - z_0 is optimal (score 0); we test that the imagined z
 """
 from __future__ import annotations
 
+import dataclasses
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -144,6 +147,23 @@ def test_guided_reaches_optimum(runs):
     chunk, _, info = runs["gui"]
     assert err(chunk) < 0.05, err(chunk)
     assert info["guide_grad"].shape == (GUI.num_steps, H, 7)
+
+
+def test_guided_candidate_batches_give_the_same_plan(runs):
+    """candidate_batch runs the K guided samples in lax.map groups (bounded memory); the samples, scores and the
+    chosen chunk are those of the single vmap."""
+    chunk, _, info = runs["gui"]
+    for b in (1, 2):
+        c2, _, i2 = guided.plan(dataclasses.replace(GUI, candidate_batch=b), MODELS, {}, OBS, TARGET, KEY)
+        np.testing.assert_allclose(np.asarray(i2["scores"]), np.asarray(info["scores"]), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(c2), np.asarray(chunk), rtol=1e-5, atol=1e-6)
+        assert int(i2["chosen"]) == int(info["chosen"])
+    cfg2 = dataclasses.replace(GUI, candidate_batch=2)  # the grouped path really runs: a scan over K/2 = 2 groups
+    lengths = lambda c: set(re.findall(r"length=(\d+)", str(jax.make_jaxpr(  # noqa: E731
+        lambda: guided.plan(c, MODELS, {}, OBS, TARGET, KEY))())))
+    assert "2" in lengths(cfg2) and "2" not in lengths(GUI)
+    with pytest.raises(ValueError, match="candidate_batch must divide"):
+        dataclasses.replace(GUI, candidate_batch=3)
 
 
 def test_guided_gradient_matches_finite_difference(runs):

@@ -29,10 +29,17 @@ class GuidedConfig:
     temperature: float | None = None
     disagreement_penalty: float = 0.0
     objective: str = "terminal"  # used both for guidance and for the final selection ("image" works too)
+    # Candidates guided at once (None: all K in one vmap). Each candidate's guidance backpropagates through the
+    # world model at every flow step, so memory grows with K; at the default config guided K=256 in one vmap asks
+    # for 63 GiB. A batch runs the K as lax.map over K/candidate_batch groups: same samples, bounded memory.
+    candidate_batch: int | None = None
 
     def __post_init__(self):
         if self.K < 1 or self.H < 1 or self.num_steps < 1:
             raise ValueError("K, H and num_steps must be >= 1")
+        if self.candidate_batch is not None and not (1 <= self.candidate_batch <= self.K
+                                                      and self.K % self.candidate_batch == 0):
+            raise ValueError(f"candidate_batch must divide K={self.K}, got {self.candidate_batch}")
         if self.temperature is not None and not self.temperature > 0:
             raise ValueError(f"temperature must be None or > 0, got {self.temperature}")
         if self.objective not in common.OBJECTIVES:
@@ -58,9 +65,14 @@ def plan(cfg: GuidedConfig, models: common.Models, planner_state: dict, obs: dic
     guide_fn = make_guide_fn(models, cfg.objective, obs, goal)
     k_prop, k_sel = jax.random.split(key)
     keys = jax.random.split(k_prop, cfg.K)
-    u, ginfo = jax.vmap(lambda k: models.guided_propose(models.params, k, obs["z"], obs["s"], guide_fn,
-                                                         cfg.num_steps, cfg.alpha_schedule,
-                                                         cfg.at_clean_estimate))(keys)  # [K, H, 7]
+    def propose(k):  # one candidate: [H, 7] and its guidance info
+        return models.guided_propose(models.params, k, obs["z"], obs["s"], guide_fn, cfg.num_steps,
+                                     cfg.alpha_schedule, cfg.at_clean_estimate)
+
+    if cfg.candidate_batch is None or cfg.candidate_batch == cfg.K:
+        u, ginfo = jax.vmap(propose)(keys)  # [K, H, 7]
+    else:
+        u, ginfo = jax.lax.map(propose, keys, batch_size=cfg.candidate_batch)  # [K, H, 7], K/batch vmaps in turn
     common.check_H(u, cfg.H, "guided_propose")
     scores, _ = score_candidates(models, cfg.objective, cfg.disagreement_penalty, obs, goal, u)
     idx, fallback = common.choose(scores, k_sel, cfg.temperature)
