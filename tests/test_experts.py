@@ -1,7 +1,7 @@
 """Scripted expert and play policy: bounded actions, waypoint progress, noise knobs (run eagerly: cheap on CPU).
 
 The >= 95% expert success figure over 256 vmapped episodes per task comes from
-``python -m experiments.expert_eval --episodes 256`` on a GPU (experiments/results/expert_success_gpu.json, one H100)."""
+``python -m experiments.expert_eval --episodes 256`` on one GPU (experiments/results/expert_success_gpu.json)."""
 
 from __future__ import annotations
 
