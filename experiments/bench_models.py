@@ -156,8 +156,8 @@ def bench_plan(cfg, models_params, *, Ks=(16, 64, 256), iters=5, on_result=None)
         except jax.errors.JaxRuntimeError as e:  # e.g. guided K=256 at the default config: out of device memory
             out[name] = {"error": str(e).splitlines()[0][:300], "H": cfg.flow.H}
             print(f"[jvf] bench: {name} failed: {out[name]['error']}", flush=True)
-            continue
-        out[name] = {"ms_per_step": 1e3 * dt, "compile_s": comp, "H": cfg.flow.H}
+        else:
+            out[name] = {"ms_per_step": 1e3 * dt, "compile_s": comp, "H": cfg.flow.H}
         if on_result is not None:
             on_result(out)
     return out

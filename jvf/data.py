@@ -636,7 +636,8 @@ def generate(cfg: GenerateConfig, out: str | os.PathLike, *, force: bool = False
 
     if todo:
         print(f"[jvf] data: compiling the generation program (batch {cfg.batch}, {cfg.num_steps} steps, "
-              f"{cfg.image_size} px; minutes on a CPU unless the persistent compilation cache has it) and writing {len(todo)} shard(s)",
+              f"{cfg.image_size} px; minutes on a CPU unless the persistent compilation cache has it) and writing "
+              f"{len(todo)} shard(s)",
               file=sys.stderr, flush=True)
     try:
         for i in todo:

@@ -440,7 +440,6 @@ def _png(image: Any, image_size: list[int] | None, where: str) -> bytes:
 
 
 @functools.lru_cache(maxsize=1)
-@functools.lru_cache(maxsize=1)
 def _mcap_version() -> str:
     import importlib.metadata
 
@@ -450,6 +449,7 @@ def _mcap_version() -> str:
         return "?"
 
 
+@functools.lru_cache(maxsize=1)
 def _git_rev() -> str | None:
     here = Path(__file__).resolve().parent
     try:

@@ -41,10 +41,11 @@ def test_shipped_manifest_and_stages(env):
         assert rec["metrics"]["steps_done"] > 0 and all(np.isfinite(v) for v in rec["metrics"].values()
                                                         if isinstance(v, (int, float)))
         expected = pipeline.STAGE_CFG[stage][1](cfg)
-        params, got = pipeline.load_stage(d, stage, expected)  # raises CheckpointError naming any config mismatch
-        assert got == expected
         like = jax.eval_shape(lambda k: INIT[stage](k, expected), jax.random.key(0))  # shapes only, no compute
-        checkpoint.load(str(d / stage), cfg_cls=pipeline.STAGE_CFG[stage][0], like=like)  # tree, shapes, dtypes
+        # raises CheckpointError naming any config field, tensor, shape or dtype that differs
+        params, got, _ = checkpoint.load(str(d / stage), cfg_cls=pipeline.STAGE_CFG[stage][0], expected_cfg=expected,
+                                         like=like)
+        assert got == expected
         assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(params)), stage
     ev = man["evaluation"]
     assert ev["provenance"]["git_revision"] and {"world_model", "probe", "value", "prior"} <= set(ev)
