@@ -47,6 +47,11 @@ def main(argv=None) -> int:
         embed = TextTable(args.text_table).embed
     env = envs.make(args.env, args.split)
     results = {}
+
+    def save():  # after every batch, so a run cut short by a time limit keeps every finished batch
+        write_json(args.out, {"provenance": provenance(), "env": args.env, "split": args.split,
+                              "language_split": args.language_split, "ckpt": args.ckpt, "results": results})
+
     for planner in [p for p in args.planners.split(",") if p]:
         kw = {"guidance": args.guidance} if planner == "guided" else {}
         try:
@@ -73,16 +78,16 @@ def main(argv=None) -> int:
                                        planner=planner, execute=args.execute, image_size=runner.cfg.image_size,
                                        force=True, start_index=done)
             done += n
-        k = int(np.sum(succ))
-        lo, hi = evaluate.wilson(k, len(succ))
-        results[planner] = {"success_rate": k / len(succ), "successes": k, "episodes": len(succ), "wilson95": [lo, hi],
-                            "mean_steps": float(np.mean(steps)), "wall_seconds": time.perf_counter() - t0,
-                            "iteration_ms_mean": 1e3 * float(np.mean(iters)) if iters else None,
-                            "batch": args.batch, "K": args.K, "execute": args.execute,
-                            "planner_config": repr(agent.planner_cfg)}
+            k = int(np.sum(succ))
+            lo, hi = evaluate.wilson(k, len(succ))
+            results[planner] = {"success_rate": k / len(succ), "successes": k, "episodes": len(succ),
+                                "wilson95": [lo, hi], "mean_steps": float(np.mean(steps)),
+                                "wall_seconds": time.perf_counter() - t0,
+                                "iteration_ms_mean": 1e3 * float(np.mean(iters)) if iters else None,
+                                "batch": args.batch, "K": args.K, "execute": args.execute,
+                                "planner_config": repr(agent.planner_cfg), "complete": done >= args.episodes}
+            save()
         print(f"[jvf] {planner}: {k}/{len(succ)} = {k / len(succ):.3f} (95% CI {lo:.3f}-{hi:.3f})", flush=True)
-    write_json(args.out, {"provenance": provenance(), "env": args.env, "split": args.split,
-                          "language_split": args.language_split, "ckpt": args.ckpt, "results": results})
     return 0
 
 

@@ -21,8 +21,9 @@ step train "${TRAIN_S:-230}" python3 -m jvf.pipeline --env "$ENV" --data "$D" --
 pack() { tar -cf "$OUT/ckpt_a.tar" "$C/manifest.json" "$C/encoder" "$C/world_model" "$D/manifest.json" 2>/dev/null
   tar -cf - "$C/prior" "$C/value" 2>/dev/null | split -b 15m - "$OUT/ckpt_b.tar.part-"; }  # files come back <= 16 MiB
 pack
-step closed_loop "${CL_S:-110}" python3 -m experiments.closed_loop --ckpt "$C" --env "$ENV" --planners select,guided \
-  --episodes 100 --batch 25 --text-table "$T" --out "$OUT/closed_loop_$ENV.json"
+step closed_loop "${CL_S:-110}" python3 -m experiments.closed_loop --ckpt "$C" --env "$ENV" \
+  --planners "${PLANNERS:-select,guided}" --episodes "${CL_EPISODES:-100}" --batch "${CL_BATCH:-25}" \
+  --text-table "$T" --out "$OUT/closed_loop_$ENV.json"
 step evaluate "${EVAL_S:-45}" python3 -m jvf.evaluate --ckpt "$C" --data "$D" --text-table "$T" \
   --out "$OUT/offline_$ENV.json" --update-manifest
 pack
