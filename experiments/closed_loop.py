@@ -32,6 +32,8 @@ def main(argv=None) -> int:
     ap.add_argument("--K", type=int, default=64)
     ap.add_argument("--execute", type=int, default=2)
     ap.add_argument("--guidance", type=float, default=0.002, help="alpha of guided sampling (raw action units)")
+    ap.add_argument("--candidate-batch", type=int, default=None,
+                    help="guided only: candidates guided at once per env (bounds memory; same plan)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--text-table", default=None)
     ap.add_argument("--log-dir", default=None, help="also write one MCAP log per episode here")
@@ -53,7 +55,7 @@ def main(argv=None) -> int:
                               "language_split": args.language_split, "ckpt": args.ckpt, "results": results})
 
     for planner in [p for p in args.planners.split(",") if p]:
-        kw = {"guidance": args.guidance} if planner == "guided" else {}
+        kw = {"guidance": args.guidance, "candidate_batch": args.candidate_batch} if planner == "guided" else {}
         try:
             agent = mpc.load_agent(args.ckpt, planner, K=args.K, **kw)
         except (mpc.AgentError, ValueError) as e:
