@@ -23,7 +23,7 @@ pack() { tar -cf "$OUT/ckpt_a.tar" "$C/manifest.json" "$C/encoder" "$C/world_mod
 pack
 step closed_loop "${CL_S:-110}" python3 -m experiments.closed_loop --ckpt "$C" --env "$ENV" \
   --planners "${PLANNERS:-select,guided}" --episodes "${CL_EPISODES:-100}" --batch "${CL_BATCH:-25}" \
-  --text-table "$T" --out "$OUT/closed_loop_$ENV.json"
+  --candidate-batch "${CAND_BATCH:-16}" --text-table "$T" --out "$OUT/closed_loop_$ENV.json"
 step evaluate "${EVAL_S:-45}" python3 -m jvf.evaluate --ckpt "$C" --data "$D" --text-table "$T" \
   --out "$OUT/offline_$ENV.json" --update-manifest
 pack
