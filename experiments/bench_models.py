@@ -12,6 +12,7 @@ config's sizes (timing does not depend on the weights).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -65,37 +66,40 @@ def _models(cfg: pipeline.PipelineConfig, ckpt: str | None):
             "prior": flow_mod.init(k, cfg.flow), "value": value_mod.init(k, cfg.value)}
 
 
-def bench_wm(cfg, params, *, batches=(64, 256), iters=10) -> dict:
-    out = {"config": {"width": cfg.wm.width, "depth": cfg.wm.depth, "tokens_per_step": cfg.wm.tokens_per_step,
-                      "window": cfg.window}}
+def _bench_train_step(wcfg: wm.WorldModelConfig, opt, T: int, B: int, iters: int) -> dict:
+    """Time one jitted world-model train step on a random batch [B, T(+1), ...]; FLOPs from XLA's cost analysis."""
     dtype = train.default_compute_dtype()
-    opt = cfg.wm_train.optim()
-    for B in batches:
-        T = cfg.window
-        rng = np.random.default_rng(0)
-        batch = {"z": jnp.asarray(rng.standard_normal((B, T + 1, cfg.wm.num_patches, cfg.wm.embed_dim)), jnp.float32),
-                 "s": jnp.asarray(rng.standard_normal((B, T + 1, 7)), jnp.float32),
-                 "a": jnp.asarray(rng.standard_normal((B, T, 7)), jnp.float32)}
-        step = train.world_model_train_step(cfg.wm, opt, jnp.dtype(dtype).name)
-        state = train.init_world_model_state_jit(jax.random.key(1), cfg.wm, opt)
-        flops = _flops(step, state, batch)
+    rng = np.random.default_rng(0)
+    batch = {"z": jnp.asarray(rng.standard_normal((B, T + 1, wcfg.num_patches, wcfg.embed_dim)), jnp.float32),
+             "s": jnp.asarray(rng.standard_normal((B, T + 1, 7)), jnp.float32),
+             "a": jnp.asarray(rng.standard_normal((B, T, 7)), jnp.float32)}
+    step = train.world_model_train_step(wcfg, opt, jnp.dtype(dtype).name)
+    state = train.init_world_model_state_jit(jax.random.key(1), wcfg, opt)
+    flops = _flops(step, state, batch)
+    t0 = time.perf_counter()
+    state, m = step(state, batch)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    ts = []
+    for _ in range(iters):
         t0 = time.perf_counter()
         state, m = step(state, batch)
         jax.block_until_ready(m)
-        compile_s = time.perf_counter() - t0
-        ts = []
-        for _ in range(iters):
-            t0 = time.perf_counter()
-            state, m = step(state, batch)
-            jax.block_until_ready(m)
-            ts.append(time.perf_counter() - t0)
-        dt = float(np.median(ts))
-        tokens = B * T * cfg.wm.tokens_per_step
-        peak = _peak()
-        out[f"train_B{B}"] = {"step_ms": 1e3 * dt, "tokens_per_s": tokens / dt, "flops_per_step": flops,
-                              "achieved_tflops": flops / dt / 1e12 if flops else None,
-                              "mfu": flops / dt / peak if (flops and peak) else None, "compile_s": compile_s,
-                              "compute_dtype": jnp.dtype(dtype).name}
+        ts.append(time.perf_counter() - t0)
+    dt = float(np.median(ts))
+    peak = _peak()
+    return {"step_ms": 1e3 * dt, "tokens_per_s": B * T * wcfg.tokens_per_step / dt, "flops_per_step": flops,
+            "achieved_tflops": flops / dt / 1e12 if flops else None,
+            "mfu": flops / dt / peak if (flops and peak) else None, "compile_s": compile_s,
+            "compute_dtype": jnp.dtype(dtype).name}
+
+
+def bench_wm(cfg, params, *, batches=(64, 256), iters=10) -> dict:
+    out = {"config": {"width": cfg.wm.width, "depth": cfg.wm.depth, "tokens_per_step": cfg.wm.tokens_per_step,
+                      "window": cfg.window}}
+    opt = cfg.wm_train.optim()
+    for B in batches:
+        out[f"train_B{B}"] = _bench_train_step(cfg.wm, opt, cfg.window, B, iters)
     z0 = jnp.zeros((cfg.wm.num_patches, cfg.wm.embed_dim), jnp.float32)
     s0 = jnp.zeros((7,), jnp.float32)
     for K in (64, 256):
@@ -104,6 +108,24 @@ def bench_wm(cfg, params, *, batches=(64, 256), iters=10) -> dict:
         for name, p in (("f32", params), ("bf16", train.cast_floating(params, jnp.bfloat16))):
             dt, c = _time(roll, u, p, iters=iters)
             out[f"rollout_K{K}_H{cfg.flow.H}_{name}"] = {"ms": 1e3 * dt, "compile_s": c}
+    return out
+
+
+def bench_wm_scale(cfg, *, widths=(192, 512, 1024), B: int = 256, iters: int = 5, on_result=None) -> dict:
+    """MFU of the same train step at wider predictors (depth 12 above the default width, heads of 64): how far the
+    default model's low MFU is its size rather than the implementation. Random weights, the default token layout."""
+    out = {}
+    opt = cfg.wm_train.optim()
+    for w in widths:
+        wcfg = cfg.wm if w == cfg.wm.width else dataclasses.replace(cfg.wm, width=w, depth=12, heads=w // 64)
+        name = f"width{w}_depth{wcfg.depth}_B{B}"
+        try:
+            out[name] = _bench_train_step(wcfg, opt, cfg.window, B, iters)
+        except jax.errors.JaxRuntimeError as e:  # out of device memory at the largest width
+            out[name] = {"error": str(e).splitlines()[0][:300]}
+        print(f"[jvf] bench: wm {name}: {out[name]}", flush=True)
+        if on_result is not None:
+            on_result(out)
     return out
 
 
@@ -165,11 +187,13 @@ def bench_plan(cfg, models_params, *, Ks=(16, 64, 256), iters=5, on_result=None)
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.bench_models", description=__doc__.split("\n")[0])
-    ap.add_argument("--what", default="wm,prior,plan")
+    ap.add_argument("--what", default="wm,prior,plan", help="any of wm, wm_scale, prior, plan")
     ap.add_argument("--config", default="default")
     ap.add_argument("--ckpt", default=None)
     ap.add_argument("--Ks", default="16,64,256")
     ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--scale-widths", default="192,512,1024", help="wm_scale: predictor widths to time")
+    ap.add_argument("--scale-batch", type=int, default=256, help="wm_scale: windows per train step")
     ap.add_argument("--out", default=None, help="default: experiments/results/bench_models_<backend>.json")
     args = ap.parse_args(argv)
     cfg = pipeline.get_config(args.config)
@@ -181,6 +205,12 @@ def main(argv=None) -> int:
         print("[jvf] bench: world model (training step, rollout)", flush=True)
         res["world_model"] = bench_wm(cfg, params["world_model"], iters=args.iters)
         write_json(out, res)  # after every section: a run killed by its time limit keeps what it measured
+    if "wm_scale" in what:
+        print("[jvf] bench: world-model train step at wider predictors (MFU against size)", flush=True)
+        res["world_model_scale"] = bench_wm_scale(cfg, widths=tuple(int(w) for w in args.scale_widths.split(",")),
+                                                  B=args.scale_batch, iters=args.iters,
+                                                  on_result=lambda r: write_json(out, {**res, "world_model_scale": r}))
+        write_json(out, res)
     if "prior" in what:
         print("[jvf] bench: flow prior sampling", flush=True)
         res["prior"] = bench_prior(cfg, params["prior"], iters=args.iters)

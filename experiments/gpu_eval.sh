@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One-GPU evaluation job for the shipped checkpoints (no training): closed-loop success with held-out paraphrases on
-# split train (select and guided, 100 episodes each). PLAN_S, ENV_S, DATA_S > 0 also run the planner latency table at
-# K = 16, 64, 256, the env throughput at B = 4096, and `make data ENV=drawer EPISODES=2000` (64x64), timed.
+# split train (select and guided, 100 episodes each). PLAN_S, SCALE_S, ENV_S, DATA_S > 0 also run the planner latency
+# table at K = 16, 64, 256, the world-model train step's MFU at wider predictors, the env throughput at B = 4096, and `make data ENV=drawer EPISODES=2000` (64x64), timed.
 # Each step has its own time limit and writes its JSON as it goes.
 # Usage (GPU machine, repo root, $OUT collects results): ENVS="drawer pick" bash experiments/gpu_eval.sh
 set -u
@@ -19,6 +19,8 @@ for ENV in ${ENVS:-drawer pick}; do
 done
 [ "${PLAN_S:-0}" -gt 0 ] && step plan "$PLAN_S" python3 -m experiments.bench_models --what plan --Ks 16,64,256 --iters 5 \
   --out "$OUT/bench_models_gpu_plan_k256.json"
+[ "${SCALE_S:-0}" -gt 0 ] && step wm_scale "$SCALE_S" python3 -m experiments.bench_models --what wm_scale --iters 5 \
+  --out "$OUT/bench_models_gpu_wm_scale.json"
 # What `make data ENV=drawer EPISODES=2000` runs (64x64), timed, then the loader benchmark of `make bench-data`.
 [ "${DATA_S:-0}" -gt 0 ] && step data "$DATA_S" python3 -m jvf.data generate --env drawer --episodes 2000 \
   --out /tmp/data/drawer2000 --image-size 64 --no-progress && \
