@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One-GPU evaluation job for the shipped checkpoints (no training): closed-loop success with held-out paraphrases on
 # split train (select and guided, 100 episodes each). PLAN_S, SCALE_S, ENV_S, DATA_S > 0 also run the planner latency
-# table at K = 16, 64, 256, the world-model train step's MFU at wider predictors, the env throughput at B = 4096, and `make data ENV=drawer EPISODES=2000` (64x64), timed.
+# table at K = 16, 64, 256, the world-model train step's MFU at wider predictors, the env throughput at B = 4096,
+# and `make data ENV=drawer EPISODES=2000` (64x64), timed.
 # Each step has its own time limit and writes its JSON as it goes.
 # Usage (GPU machine, repo root, $OUT collects results): ENVS="drawer pick" bash experiments/gpu_eval.sh
 set -u
