@@ -25,7 +25,7 @@ done
 # What `make data ENV=drawer EPISODES=2000` runs (64x64), timed, then the loader benchmark of `make bench-data`.
 [ "${DATA_S:-0}" -gt 0 ] && step data "$DATA_S" python3 -m jvf.data generate --env drawer --episodes 2000 \
   --out /tmp/data/drawer2000 --image-size 64 --no-progress && \
-  step bench_data 60 python3 -m jvf.data bench /tmp/data/drawer2000 --out "$OUT/bench_data_gpu.json"
+  step bench_data 40 python3 -m jvf.data bench /tmp/data/drawer2000 --out "$OUT/bench_data_gpu.json"
 [ "${ENV_S:-0}" -gt 0 ] && step env "$ENV_S" python3 -m experiments.bench_env --batches 4096 --steps 20 \
   --out "$OUT/bench_env_gpu_4096.json"
 tar -cf "$OUT/logs.tar" -C "$OUT" $(cd "$OUT" && ls *.log) && rm -f "$OUT"/*.log
