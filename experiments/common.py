@@ -6,20 +6,15 @@ import datetime
 import json
 import os
 import platform
-import subprocess
 import sys
 
 import jax
 
 
 def git_revision() -> str:
-    try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True).stdout.strip()
-        return rev + ("-dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return os.environ.get("JVF_GIT_REV", "unknown")
+    from jvf.logs import _git_rev
+
+    return _git_rev() or "unknown"
 
 
 def provenance() -> dict:

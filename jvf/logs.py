@@ -451,6 +451,10 @@ def _mcap_version() -> str:
 
 @functools.lru_cache(maxsize=1)
 def _git_rev() -> str | None:
+    """The checkout's revision (``git describe --always --dirty --abbrev=40``). ``JVF_GIT_REV``, when set, wins: a
+    copy of the tree whose ``.git`` is not the one it came from (a remote device's copy) says where it came from."""
+    if os.environ.get("JVF_GIT_REV"):
+        return os.environ["JVF_GIT_REV"]
     here = Path(__file__).resolve().parent
     try:
         out = subprocess.run(

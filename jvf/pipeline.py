@@ -549,8 +549,10 @@ class Resume:
 
 def _loop(name: str, step_fn, state, batch, steps: int, *, log_every: int, progress: bool, log: list,
           max_seconds: float | None = None, resume: Resume | None = None, model_cfg=None):
-    """Run from state.step to ``steps`` (stopping early if ``max_seconds`` of wall time pass; the metrics say how
-    many ran), saving mid-stage checkpoints through ``resume``."""
+    """Run from state.step to ``steps`` (stopping early once ``max_seconds`` of training time have passed; the metrics
+    say how many ran), saving mid-stage checkpoints through ``resume``. The budget's clock starts when the first step
+    (which compiles) has finished, so a budget buys training steps, not compilation; ``first_step_seconds`` in the
+    metrics says what the compile cost."""
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
@@ -559,10 +561,16 @@ def _loop(name: str, step_fn, state, batch, steps: int, *, log_every: int, progr
     last = dict(log[-1]) if log else {}
     last.pop("step", None)
     done = start
+    first_step_s = None
+    t_budget = t0
     for i in bar:
         state, m = step_fn(state, batch)
         done = i + 1
-        out_of_time = max_seconds is not None and i % 10 == 9 and time.perf_counter() - t0 > max_seconds
+        if first_step_s is None:
+            jax.block_until_ready(m)
+            first_step_s = time.perf_counter() - t0
+            t_budget = time.perf_counter()
+        out_of_time = max_seconds is not None and i % 10 == 9 and time.perf_counter() - t_budget > max_seconds
         if (i + 1) % log_every == 0 or i + 1 == steps or out_of_time:
             last = {k: float(v) for k, v in jax.device_get(m).items()}
             if not all(np.isfinite(v) for v in last.values()):
@@ -575,6 +583,8 @@ def _loop(name: str, step_fn, state, batch, steps: int, *, log_every: int, progr
             print(f"[jvf] {name}: stopping after {done}/{steps} steps (time budget {max_seconds:.0f} s)", flush=True)
             break
     jax.block_until_ready(state)
+    if first_step_s is not None:
+        last["first_step_seconds"] = first_step_s
     return state, dict(last, steps_done=done), time.perf_counter() - t0
 
 
@@ -674,14 +684,9 @@ def load_stage(out: str | os.PathLike, stage: str, expected_cfg=None):
 
 
 def _git_revision() -> str:
-    import subprocess
+    from jvf.logs import _git_rev
 
-    try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                             cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()
-        return rev
-    except (OSError, subprocess.CalledProcessError):
-        return os.environ.get("JVF_GIT_REV", "unknown")
+    return _git_rev() or "unknown"
 
 
 def _read_manifest(out: Path) -> dict:
@@ -810,7 +815,8 @@ def main(argv=None) -> int:
     ap.add_argument("--value-objective", default=None,
                     help=f"value stage objective, one of {', '.join(VALUE_OBJECTIVES)} (default: the config's, "
                          f"{PipelineConfig.__dataclass_fields__['value_objective'].default})")
-    ap.add_argument("--budget", default="", help="per-stage wall-time caps in s, e.g. encoder=40,world_model=90")
+    ap.add_argument("--budget", default="",
+                    help="per-stage training-time caps in s, compilation excluded, e.g. encoder=40,world_model=90")
     ap.add_argument("--ckpt-every", type=int, default=500, help="mid-stage checkpoint period (steps)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)

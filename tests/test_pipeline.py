@@ -123,3 +123,28 @@ def test_text_table_round_trip(tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"junk")
     with pytest.raises(language.LanguageModelError, match="unreadable"):
         language.TextTable(tmp_path / "bad.npz")
+
+
+def test_time_budget_counts_training_not_the_compiling_first_step():
+    """The budget's clock starts after the first (compiling) step: a slow first step does not eat it, slow training
+    steps do, and the metrics report the first step's time."""
+    import time
+    from types import SimpleNamespace
+
+    import jax.numpy as jnp
+
+    def make_step(first_s, rest_s):
+        def step(state, batch):
+            time.sleep(first_s if state.step == 0 else rest_s)
+            return SimpleNamespace(step=state.step + 1), {"loss": jnp.float32(state.step)}
+        return step
+
+    start = SimpleNamespace(step=0)
+    # a 1 s first step, then fast steps: all 30 steps run within a 0.5 s budget
+    _, m, _ = pipeline._loop("t", make_step(1.0, 0.0), start, None, 30, log_every=10, progress=False, log=[],
+                             max_seconds=0.5)
+    assert m["steps_done"] == 30 and m["first_step_seconds"] >= 1.0, m
+    # 0.1 s training steps: the budget stops the run at the first check past 0.5 s (checks every 10 steps)
+    _, m, _ = pipeline._loop("t", make_step(0.0, 0.1), start, None, 30, log_every=10, progress=False, log=[],
+                             max_seconds=0.5)
+    assert m["steps_done"] == 10, m
