@@ -36,7 +36,10 @@ DATA_DIR ?= data/$(ENV)
 CKPT_DIR ?= checkpoints/$(ENV)
 # CONFIG=tiny trains on 16 px frames in seconds (CPU tests); CONFIG=default on 64 px frames (one GPU, minutes).
 IMAGE_SIZE := $(if $(filter tiny,$(CONFIG)),16,64)
-TRAIN := $(PYTHON) -m jvf.pipeline --env $(ENV) --data $(DATA_DIR) --out $(CKPT_DIR) --config $(CONFIG)
+# BUDGET=encoder=300,world_model=540 caps a stage's training time in s (compilation excluded); a cut stage is final.
+# PAUSE_AFTER=580 saves the running stage and exits (code 3) after that many wall seconds; the same command continues.
+TRAIN := $(PYTHON) -m jvf.pipeline --env $(ENV) --data $(DATA_DIR) --out $(CKPT_DIR) --config $(CONFIG) \
+	$(if $(BUDGET),--budget $(BUDGET)) $(if $(PAUSE_AFTER),--pause-after $(PAUSE_AFTER))
 
 data: $(STAMP)
 	$(PYTHON) -m jvf.data generate --env $(ENV) --episodes $(EPISODES) --out $(DATA_DIR) --image-size $(IMAGE_SIZE)

@@ -18,8 +18,12 @@ step() { local name=$1 limit=$2; shift 2; local t0=$SECONDS
   echo "[gpu_run] $name rc=$rc $((SECONDS - t0))s"; tail -4 "$OUT/$name.log"; }
 step data "${DATA_S:-140}" python3 -m jvf.data generate --env "$ENV" --episodes "$EPISODES" --batch 256 \
   --shard-episodes 256 --out "$D" --no-progress --log-fraction 0.004 --log-dir "$OUT/mcap"
-step train "${TRAIN_S:-300}" python3 -m jvf.pipeline --env "$ENV" --data "$D" --out "$C" --config default \
-  --text-table "$T" --no-progress --budget "${BUDGET:-encoder=25,world_model=60,prior=30,value=35}" ${TRAIN_ARGS:-}
+# BUDGET caps each stage's training time (compilation excluded; a cut stage is final); BUDGET= (empty) trains the
+# configured steps. The stage pauses cleanly 20 s before the step's limit; on the same warm machine, the next call
+# continues it (jvf.pipeline --pause-after, exit code 3 = paused).
+TRAIN_S=${TRAIN_S:-300}; BUDGET=${BUDGET-encoder=25,world_model=60,prior=30,value=35}
+step train "$TRAIN_S" python3 -m jvf.pipeline --env "$ENV" --data "$D" --out "$C" --config default \
+  --text-table "$T" --no-progress ${BUDGET:+--budget "$BUDGET"} --pause-after $((TRAIN_S - 20)) ${TRAIN_ARGS:-}
 pack() { tar -cf "$OUT/ckpt_a.tar" "$C/manifest.json" "$C/encoder" "$C/world_model" "$D/manifest.json" 2>/dev/null
   tar -cf - "$C/prior" "$C/value" 2>/dev/null | split -b 15m - "$OUT/ckpt_b.tar.part-"; }  # files come back <= 16 MiB
 pack

@@ -148,3 +148,27 @@ def test_time_budget_counts_training_not_the_compiling_first_step():
     _, m, _ = pipeline._loop("t", make_step(0.0, 0.1), start, None, 30, log_every=10, progress=False, log=[],
                              max_seconds=0.5)
     assert m["steps_done"] == 10, m
+
+
+def test_pause_after_saves_state_and_the_same_command_continues_bit_identically(tiny_run, tmp_path):
+    """--pause-after: the running stage saves its full training state and stops (exit code 3 from the CLI); running
+    again continues from it, and the finished encoder equals one trained without pauses."""
+    from safetensors.numpy import load_file
+
+    ds, _, _, _ = tiny_run
+    cfg = pipeline.get_config("tiny", encoder_train=25)
+    whole, paused = tmp_path / "whole", tmp_path / "paused"
+    pipeline.run("drawer", ds, whole, cfg, stages=["encoder"], progress=False, command="test")
+    # the deadline has passed at once; the check runs every 10 steps
+    with pytest.raises(pipeline.Paused, match="paused at step 10/25"):
+        pipeline.run("drawer", ds, paused, cfg, stages=["encoder"], progress=False, command="test", pause_after=0.0)
+    assert checkpoint.latest_step(str(paused / "encoder" / pipeline.TRAIN_STATE)) == 10
+    rc = pipeline.main(["--env", "drawer", "--data", str(ds), "--out", str(paused), "--config", "tiny",
+                        "--stages", "encoder", "--encoder-steps", "25", "--pause-after", "0", "--no-progress"])
+    assert rc == 3 and checkpoint.latest_step(str(paused / "encoder" / pipeline.TRAIN_STATE)) == 20
+    assert not pipeline.stage_done(paused, "encoder")
+    pipeline.run("drawer", ds, paused, cfg, stages=["encoder"], progress=False, command="test")
+    assert checkpoint.latest_step(str(paused / "encoder")) == 25
+    a = load_file(str(whole / "encoder" / "step_000025" / "params.safetensors"))
+    b = load_file(str(paused / "encoder" / "step_000025" / "params.safetensors"))
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
