@@ -2,6 +2,7 @@
 # One-GPU benchmark job (no training): expert success over 256 episodes per task, env throughput at B=1024/4096,
 # and the model/planner benchmarks at the default config's sizes (random weights; timing does not depend on them).
 # Usage (GPU machine, repo root, $OUT collects results): bash experiments/gpu_bench.sh
+# Before the first call: ../shared/tools/device-wheels.sh && python -m experiments.slim_device_wheels (fits 64 MiB).
 # Pass JVF_GIT_REV=<the local HEAD> in the run command: the device's copy of .git may be stale, and every JSON,
 # manifest and log records that revision.
 set -u

@@ -5,6 +5,7 @@
 # and `make data ENV=drawer EPISODES=2000` (64x64), timed.
 # Each step has its own time limit and writes its JSON as it goes.
 # Usage (GPU machine, repo root, $OUT collects results): ENVS="drawer pick" bash experiments/gpu_eval.sh
+# Before the first call: ../shared/tools/device-wheels.sh && python -m experiments.slim_device_wheels (fits 64 MiB).
 # Pass JVF_GIT_REV=<the local HEAD> in the run command: the device's copy of .git may be stale, and every JSON,
 # manifest and log records that revision.
 set -u

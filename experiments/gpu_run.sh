@@ -5,6 +5,7 @@
 # Wheels for mujoco/mjx/brax/mcap travel in .whl (../shared/tools/device-wheels.sh), the MiniLM text table in
 # .jvf_text (python -m jvf.language table .jvf_text/minilm_table.npz). Each step has its own time limit so one slow
 # step cannot take the others down; what a step finished is kept.
+# Before the first call: ../shared/tools/device-wheels.sh && python -m experiments.slim_device_wheels (fits 64 MiB).
 # Pass JVF_GIT_REV=<the local HEAD> in the run command: the device's copy of .git may be stale, and every JSON,
 # manifest and log records that revision.
 set -u
