@@ -49,9 +49,10 @@ def main(argv=None) -> int:
         embed = TextTable(args.text_table).embed
     env = envs.make(args.env, args.split)
     results = {}
+    prov = provenance()  # at start: the revision of the code that runs, whatever is committed meanwhile
 
     def save():  # after every batch, so a run cut short by a time limit keeps every finished batch
-        write_json(args.out, {"provenance": provenance(), "env": args.env, "split": args.split,
+        write_json(args.out, {"provenance": prov, "env": args.env, "split": args.split,
                               "language_split": args.language_split, "ckpt": args.ckpt, "results": results})
 
     for planner in [p for p in args.planners.split(",") if p]:
