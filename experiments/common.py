@@ -10,18 +10,14 @@ import sys
 
 import jax
 
-
-def git_revision() -> str:
-    from jvf.logs import _git_rev
-
-    return _git_rev() or "unknown"
+from jvf import logs
 
 
 def provenance() -> dict:
     dev = jax.devices()[0]
     return {
         "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
-        "git_revision": git_revision(),
+        "git_revision": logs.git_revision() or "unknown",
         "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "jax": jax.__version__, "python": platform.python_version(),
         "backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),

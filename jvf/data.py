@@ -88,6 +88,8 @@ from typing import Any
 
 import numpy as np
 
+from jvf import logs
+
 __all__ = [
     "FORMAT",
     "DataError",
@@ -205,14 +207,8 @@ class GenerateConfig:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Small helpers: git revision, fsync'd writes, checksums
+# Small helpers: fsync'd writes, checksums
 # ----------------------------------------------------------------------------------------------------------------
-
-
-def _git_revision() -> str | None:
-    from jvf.logs import _git_rev  # git describe --always --dirty --abbrev=40, None outside a checkout
-
-    return _git_rev()
 
 
 def _now() -> str:
@@ -497,7 +493,6 @@ def _log_episodes(cfg: GenerateConfig, arrays: Mapping[str, np.ndarray], texts: 
     """MCAP logs (one file per episode, jvf.logs) of the deterministic sample of this shard's episodes."""
     from envs.splits import COLOR_NAMES
     from envs.tasks import ALL_SPECS, TASK_NAMES
-    from jvf import logs
 
     n = 0
     for e, g in enumerate(arrays["episode_index"]):
@@ -606,7 +601,7 @@ def generate(cfg: GenerateConfig, out: str | os.PathLike, *, force: bool = False
         "fields_note": "E = episodes of the shard, T1 = steps + 1 (states s_0..s_T), T = steps (actions), H = W = "
                        "image size; success[..., j] is instruction env_config.instructions[j]",
         "seed": cfg.seed, "split": cfg.split,
-        "git_revision": _git_revision(), "command": command if command is not None else [sys.executable, *sys.argv],
+        "git_revision": logs.git_revision(), "command": command if command is not None else [sys.executable, *sys.argv],
         "created_utc": (manifest or {}).get("created_utc", _now()),
         "generator": {"jax": jax.__version__, "backend": jax.default_backend(),
                       "device": getattr(dev, "device_kind", str(dev))},

@@ -450,7 +450,7 @@ def _mcap_version() -> str:
 
 
 @functools.lru_cache(maxsize=1)
-def _git_rev() -> str | None:
+def git_revision() -> str | None:
     """The checkout's revision (``git describe --always --dirty --abbrev=40``). ``JVF_GIT_REV``, when set, wins: a
     copy of the tree whose ``.git`` is not the one it came from (a remote device's copy) says where it came from."""
     if os.environ.get("JVF_GIT_REV"):
@@ -495,7 +495,7 @@ def _normalise_info(info: Mapping[str, Any]) -> dict:
             raise LogError(f"info['image_size'] must be [H, W] (positive ints) or None, got {size!r}")
     out["image_size"] = size
     out.setdefault("jvf_version", _jvf_version())
-    out.setdefault("git_rev", _git_rev())
+    out.setdefault("git_rev", git_revision())
     return out
 
 

@@ -48,7 +48,7 @@ import numpy as np
 from jvf import checkpoint
 from jvf import encoder as enc
 from jvf import flow as flow_mod
-from jvf import jepa
+from jvf import jepa, logs
 from jvf import train
 from jvf import value as value_mod
 from jvf import world_model as wm
@@ -693,12 +693,6 @@ def load_stage(out: str | os.PathLike, stage: str, expected_cfg=None):
     return jax.tree_util.tree_map(jnp.asarray, params), cfg
 
 
-def _git_revision() -> str:
-    from jvf.logs import _git_rev
-
-    return _git_rev() or "unknown"
-
-
 def _read_manifest(out: Path) -> dict:
     p = out / MANIFEST
     if p.is_file():
@@ -776,7 +770,8 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
         backend=jax.default_backend(), device=getattr(jax.devices()[0], "device_kind", str(jax.devices()[0])))
     manifest.setdefault("stages", {})
     key = jax.random.key(cfg.seed)
-    revision = _git_revision()  # the code that runs is the code at start, whatever is committed meanwhile
+    # the code that runs is the code at start, whatever is committed meanwhile
+    revision = logs.git_revision() or "unknown"
     enc_params = wm_params = None
     for i, stage in enumerate(STAGES):
         if stage in stages and not stage_done(out, stage):
