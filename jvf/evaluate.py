@@ -83,22 +83,77 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (float(c - h), float(c + h))
 
 
-def ridge_r2(x_tr, y_tr, x_te, y_te, lam: float = 1e-2) -> np.ndarray:
-    """Ridge regression fitted on train, R^2 per target dim on test. x [M, F], y [M, k] -> [k]."""
-    x_tr, x_te = jnp.asarray(x_tr, jnp.float32), jnp.asarray(x_te, jnp.float32)
-    mu, sd = x_tr.mean(0), x_tr.std(0) + 1e-6
-    x_tr, x_te = (x_tr - mu) / sd, (x_te - mu) / sd
-    y_mu = y_tr.mean(0)
-    F = x_tr.shape[1]
-    if F <= x_tr.shape[0]:
-        w = jnp.linalg.solve(x_tr.T @ x_tr + lam * x_tr.shape[0] * jnp.eye(F), x_tr.T @ jnp.asarray(y_tr - y_mu))
-    else:  # dual form
-        a = jnp.linalg.solve(x_tr @ x_tr.T + lam * x_tr.shape[0] * jnp.eye(x_tr.shape[0]), jnp.asarray(y_tr - y_mu))
-        w = x_tr.T @ a
-    pred = np.asarray(x_te @ w) + y_mu
+RIDGE_LAMBDAS = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)  # the probe's grid, in units of the train-set size
+
+
+def _ridge_fits(x_tr, y_tr, lams) -> list:
+    """Ridge weights on standardised features for every lambda of ``lams`` from one eigendecomposition.
+    x_tr [M, F], y_tr [M, k] -> (mu [F], sd [F], y_mu [k], [w [F, k] per lambda])."""
+    x = np.asarray(x_tr, np.float64)
+    mu, sd = x.mean(0), x.std(0) + 1e-6
+    x = (x - mu) / sd
+    y_mu = np.asarray(y_tr, np.float64).mean(0)
+    y = np.asarray(y_tr, np.float64) - y_mu
+    M, F = x.shape
+    if F <= M:  # primal: (X'X + lam M I) w = X'y
+        evals, V = np.linalg.eigh(x.T @ x)
+        proj = V.T @ (x.T @ y)  # [F, k]
+        ws = [V @ (proj / (evals + lam * M)[:, None]) for lam in lams]
+    else:  # dual: w = X' (XX' + lam M I)^-1 y
+        evals, U = np.linalg.eigh(x @ x.T)
+        proj = U.T @ y  # [M, k]
+        ws = [x.T @ (U @ (proj / (evals + lam * M)[:, None])) for lam in lams]
+    return [mu, sd, y_mu, ws]
+
+
+def _r2(pred, y_te) -> np.ndarray:
     sse = ((pred - y_te) ** 2).sum(0)
     sst = ((y_te - y_te.mean(0)) ** 2).sum(0)
     return 1.0 - sse / np.maximum(sst, 1e-12)
+
+
+def ridge_r2(x_tr, y_tr, x_te, y_te, lam: float = 1e-2) -> np.ndarray:
+    """Ridge regression fitted on train, R^2 per target dim on test. x [M, F], y [M, k] -> [k]."""
+    mu, sd, y_mu, (w,) = _ridge_fits(x_tr, y_tr, (lam,))
+    pred = ((np.asarray(x_te, np.float64) - mu) / sd) @ w + y_mu
+    return _r2(pred, np.asarray(y_te, np.float64))
+
+
+def ridge_r2_cv(x_tr, y_tr: dict, groups, x_te, y_te: dict, lams=RIDGE_LAMBDAS, folds: int = 4) -> dict:
+    """Ridge probes with lambda chosen per target by cross-validation over *groups* of the train set (episodes:
+    frames of one episode share its layout, so frame-level folds would reward memorising layouts), then refitted on
+    all of train. One eigendecomposition per fit serves every lambda and target.
+
+    x_tr [M, F], y_tr {name: [M, k]}, groups [M], x_te [M', F], y_te {name: [M', k]} ->
+      {name: (R^2 per dim on test [k], the chosen lambda)}. The CV score of a lambda is the mean R^2 over the dims
+      that vary in each held-out fold.
+    """
+    names = list(y_tr)
+    cols = np.cumsum([0] + [np.asarray(y_tr[n]).shape[1] for n in names])
+    Y = np.concatenate([np.asarray(y_tr[n], np.float64) for n in names], 1)  # [M, sum k]
+    groups = np.asarray(groups)
+    uniq = np.unique(groups)
+    score = np.zeros((len(names), len(lams)))
+    if len(uniq) >= 2 and len(lams) > 1:
+        fold_of = {g: i % min(folds, len(uniq)) for i, g in enumerate(np.random.default_rng(0).permutation(uniq))}
+        f = np.array([fold_of[g] for g in groups])
+        for i in range(f.max() + 1):
+            tr, va = f != i, f == i
+            mu, sd, y_mu, ws = _ridge_fits(x_tr[tr], Y[tr], lams)
+            xv = (np.asarray(x_tr[va], np.float64) - mu) / sd
+            for li, w in enumerate(ws):
+                r2 = _r2(xv @ w + y_mu, Y[va])
+                for ni in range(len(names)):
+                    part, keep = r2[cols[ni]:cols[ni + 1]], Y[va, cols[ni]:cols[ni + 1]].std(0) > 1e-6
+                    score[ni, li] += part[keep].mean() if keep.any() else 0.0
+    best = score.argmax(1)  # [names]; lams[0] without CV
+    mu, sd, y_mu, ws = _ridge_fits(x_tr, Y, lams)
+    xt = (np.asarray(x_te, np.float64) - mu) / sd
+    out = {}
+    for ni, n in enumerate(names):
+        w = ws[best[ni]][:, cols[ni]:cols[ni + 1]]
+        out[n] = (_r2(xt @ w + y_mu[cols[ni]:cols[ni + 1]], np.asarray(y_te[n], np.float64)), float(lams[best[ni]]))
+    return out
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -136,25 +191,21 @@ def probe_metrics(enc_params, ecfg, train: dict, held: dict, *, n_train: int = 8
         fr = np.asarray(d["images"][ep, t])
         s = np.asarray(d["states"][ep, t])
         o = np.asarray(d["objects"][ep, t])
-        return fr, {"ee_xyz": s[:, :3], "gripper": s[:, 6:7], "blocks_xyz": o[:, :9], "drawer": o[:, 9:10]}
+        return fr, {"ee_xyz": s[:, :3], "gripper": s[:, 6:7], "blocks_xyz": o[:, :9], "drawer": o[:, 9:10]}, \
+            np.asarray(ep)
 
     k1, k2, k3 = jax.random.split(jax.random.key(seed), 3)
-    fr_tr, y_tr = frames_targets(train, n_train, k1)
-    fr_te, y_te = frames_targets(held, n_test, k2)
+    fr_tr, y_tr, ep_tr = frames_targets(train, n_train, k1)
+    fr_te, y_te, _ = frames_targets(held, n_test, k2)
     rand_params = enc.init(k3, ecfg)
     out = {}
     for name, p in (("trained", enc_params), ("random", rand_params)):
         x_tr = _encode_all(p, ecfg, fr_tr).reshape(n_train, -1)
         x_te = _encode_all(p, ecfg, fr_te).reshape(n_test, -1)
-        res = {}
-        for k in y_tr:
-            if float(y_te[k].std()) < 1e-6:  # e.g. the drawer never moves in this dataset
-                res[k] = None
-                continue
-            r2 = ridge_r2(x_tr, y_tr[k], x_te, y_te[k])
-            keep = y_te[k].std(0) > 1e-6
-            res[k] = float(np.mean(r2[keep]))
-        out[name] = res
+        live = [k for k in y_tr if float(y_te[k].std()) >= 1e-6]  # e.g. the drawer never moves in some datasets
+        fits = ridge_r2_cv(x_tr, {k: y_tr[k] for k in live}, ep_tr, x_te, {k: y_te[k] for k in live})
+        out[name] = {k: (float(np.mean(fits[k][0][y_te[k].std(0) > 1e-6])) if k in fits else None) for k in y_tr}
+        out[f"{name}_lambda"] = {k: fits[k][1] for k in live}
     out["n_train"], out["n_test"] = n_train, n_test
     return out
 

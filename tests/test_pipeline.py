@@ -109,6 +109,31 @@ def test_statistics_against_hand_computed_cases():
     assert evaluate.ridge_r2(x[:150], y[:150], x[150:], y[150:], lam=1e-6)[0] == pytest.approx(1.0, abs=1e-4)
 
 
+def test_probe_lambda_is_cross_validated_over_episodes():
+    """The probe's ridge lambda comes from folds of whole episodes: a clean linear target keeps a small lambda and
+    R^2 ~ 1; a target that is constant per episode, with features that only fingerprint the episode (so a small
+    lambda memorises layouts), gets the largest lambda and an R^2 near 0 instead of a strongly negative one."""
+    rng = np.random.default_rng(0)
+    M, F = 400, 600  # F > M: the dual form
+    x = rng.normal(size=(M + 200, F))
+    groups = np.repeat(np.arange(30), 20)  # 30 episodes of 20 frames
+    clean = x[:, :3] @ np.array([[1.0], [2.0], [-1.0]])
+    fp = rng.normal(size=(30, F)) * 3.0
+    x_mem = x * 0.1 + fp[groups]  # each episode's frames share a fingerprint
+    layout = rng.normal(size=(30, 1))[groups]  # the target: constant per episode, unrelated to the fingerprint
+    fits = evaluate.ridge_r2_cv(x[:M, :20], {"clean": clean[:M]}, groups[:M], x[M:, :20], {"clean": clean[M:]})
+    assert fits["clean"][1] <= 1e-1 and fits["clean"][0][0] > 0.95
+    fits = evaluate.ridge_r2_cv(x_mem[:M], {"layout": layout[:M]}, groups[:M], x_mem[M:], {"layout": layout[M:]})
+    fixed = evaluate.ridge_r2(x_mem[:M], layout[:M], x_mem[M:], layout[M:], lam=1e-3)[0]
+    assert fits["layout"][1] == max(evaluate.RIDGE_LAMBDAS)
+    assert fits["layout"][0][0] > fixed and fits["layout"][0][0] > -0.3
+    # The primal (F <= M) and dual (F > M) forms agree: the same problem padded with all-zero feature columns.
+    xs, xt, yn = x[:M, :50], x[M:, :50], clean[:M] + rng.normal(size=(M, 1))
+    primal = evaluate.ridge_r2(xs, yn, xt, clean[M:], lam=0.1)
+    dual = evaluate.ridge_r2(np.pad(xs, ((0, 0), (0, 400))), yn, np.pad(xt, ((0, 0), (0, 400))), clean[M:], lam=0.1)
+    assert dual == pytest.approx(primal, abs=1e-8)
+
+
 def test_text_table_round_trip(tmp_path):
     texts = ["open the drawer", "pick up the red block"]
     enc = language.default_encoder()
