@@ -86,7 +86,7 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 RIDGE_LAMBDAS = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)  # the probe's grid, in units of the train-set size
 
 
-def _ridge_fits(x_tr, y_tr, lams) -> list:
+def _ridge_fits(x_tr, y_tr, lams) -> tuple:
     """Ridge weights on standardised features for every lambda of ``lams`` from one eigendecomposition.
     x_tr [M, F], y_tr [M, k] -> (mu [F], sd [F], y_mu [k], [w [F, k] per lambda])."""
     x = np.asarray(x_tr, np.float64)
@@ -103,7 +103,7 @@ def _ridge_fits(x_tr, y_tr, lams) -> list:
         evals, U = np.linalg.eigh(x @ x.T)
         proj = U.T @ y  # [M, k]
         ws = [x.T @ (U @ (proj / (evals + lam * M)[:, None])) for lam in lams]
-    return [mu, sd, y_mu, ws]
+    return mu, sd, y_mu, ws
 
 
 def _r2(pred, y_te) -> np.ndarray:

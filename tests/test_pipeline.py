@@ -114,7 +114,7 @@ def test_probe_lambda_is_cross_validated_over_episodes():
     R^2 ~ 1; a target that is constant per episode, with features that only fingerprint the episode (so a small
     lambda memorises layouts), gets the largest lambda and an R^2 near 0 instead of a strongly negative one."""
     rng = np.random.default_rng(0)
-    M, F = 400, 600  # F > M: the dual form
+    M, F = 400, 600  # the memorising case has F > M (dual form); the clean case uses 20 features (primal)
     x = rng.normal(size=(M + 200, F))
     groups = np.repeat(np.arange(30), 20)  # 30 episodes of 20 frames
     clean = x[:, :3] @ np.array([[1.0], [2.0], [-1.0]])
