@@ -240,6 +240,15 @@ def value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held: dict,
         out["own_ranks_first"] = float((top == own[succ]).mean())
         out["top_is_a_success"] = float(labels[succ][np.arange(int(succ.sum())), top].mean())
         out["success_states"] = int(succ.sum())
+        # Where the own instruction is not first, is the winner the same task on another object (a grounding miss,
+        # e.g. the wrong colour) or another task?
+        from envs.tasks import ALL_SPECS
+
+        task = np.asarray(ALL_SPECS)[:, 0]
+        miss = top != own[succ]
+        same = task[top[miss]] == task[own[succ][miss]]
+        out["not_first_same_task_other_object"] = float(same.mean()) if miss.any() else None
+        out["not_first_other_task"] = float((~same).mean()) if miss.any() else None
     # Imagined latents: roll out from t - k with the data's actions, k uniform in 1..H (where t - k >= 0).
     k = np.minimum(rng.integers(1, H + 1, size=len(ee)), tt)
     im = k >= 1

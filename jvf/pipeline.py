@@ -16,6 +16,8 @@ skipped, so a killed run resumes at the first unfinished stage):
                ``PipelineConfig.value_objective`` (``--value-objective``; see ``value_loss_fn``):
                  bce_rank  (default) success BCE over all 16 scene instructions + rank_weight x the V ranking loss
                            (later beats earlier along successes);
+                 bce_contrast  bce_rank + contrast_weight x a listwise loss: in a success state its succeeding
+                           instruction beats all 16 at once, wrong-colour distractors included;
                  bce       the success BCE alone (seed 4.1);
                  rank      preference ranking alone, pairs from the success signal (seed 4.2);
                  td        r by success BCE, V and Q bootstrapped through world-model rollouts (seed 4.3).
@@ -56,11 +58,11 @@ from jvf import world_model as wm
 Array = jax.Array
 STAGES = ("encoder", "world_model", "prior", "value")
 MANIFEST = "manifest.json"
-VALUE_OBJECTIVES = ("bce_rank", "bce", "rank", "td")
+VALUE_OBJECTIVES = ("bce_rank", "bce_contrast", "bce", "rank", "td")
 # PipelineConfig fields added after checkpoints were shipped, with the value that a manifest written before the field
 # existed implies: what the code did then (value_objective), or the default of a field that only an objective added
-# with it reads (td_cql_margin). The manifest's config check reads a missing field as this value.
-FIELDS_ADDED_LATER = {"value_objective": "bce_rank", "td_cql_margin": 1.0}
+# with it reads (td_cql_margin, contrast_weight). The manifest's config check reads a missing field as this value.
+FIELDS_ADDED_LATER = {"value_objective": "bce_rank", "td_cql_margin": 1.0, "contrast_weight": 1.0}
 
 
 class Paused(Exception):
@@ -103,6 +105,7 @@ class PipelineConfig:
     positive_fraction: float = 0.3  # share of value-BCE examples drawn from (state, instruction) successes
     imagined_fraction: float = 0.5  # share of value examples whose latent the world model imagines
     rank_weight: float = 0.5  # V ranking loss weight in the "bce_rank" value objective
+    contrast_weight: float = 1.0  # "bce_contrast" only: weight of the listwise instruction loss
     value_objective: str = "bce_rank"  # one of VALUE_OBJECTIVES; see value_loss_fn
     # "td" only: its conservative penalty is hinged. Random chunks are pushed down only until their soft maximum sits
     # td_cql_margin below the data chunk's Q (the gap-threshold form of CQL, in Q's units, where one predicted
@@ -144,7 +147,7 @@ CONFIGS: dict[str, PipelineConfig] = {
         stages=dict(encoder_train=StageConfig(3, 8, warmup=1), wm_train=StageConfig(3, 4, warmup=1),
                     prior_train=StageConfig(3, 8, warmup=1), value_train=StageConfig(3, 8, warmup=1)),
         window=4),
-    # A 2-core CPU, about 5-15 minutes per stage; 64x64 frames, 8x8 patch grid, narrower and shallower models.
+    # A 2-core CPU, about 1-6 minutes per stage; 64x64 frames, 4x4 grid of 16-pixel patches, narrow shallow models.
     "small": _derive(
         "small", enc.EncoderConfig(image_size=64, patch=16, width=64, depth=2, heads=4),  # 4x4 tokens of 16 px
         jepa_kw=dict(pred_width=64, pred_depth=1, pred_heads=4, block_size=(2, 2)),
@@ -169,6 +172,17 @@ CONFIGS: dict[str, PipelineConfig] = {
                     value_train=StageConfig(4000, 256, lr=3e-4, warmup=200)),
         window=10),
 }
+
+# "small" with an 8x8 grid of 8-pixel patches (64 tokens per frame), for the token-grid ablation: at 4x4 a block
+# covers a fraction of one 16-pixel patch.
+CONFIGS["small_p8"] = _derive(
+    "small_p8", dataclasses.replace(CONFIGS["small"].encoder, patch=8),
+    jepa_kw=dict(pred_width=64, pred_depth=1, pred_heads=4, block_size=(4, 4)),  # ~40% of tokens masked, as in small
+    wm_kw=dict(width=96, depth=3, heads=4, max_steps=16, rollout_steps=3),
+    flow_kw=dict(H=10, width=64, depth=2, heads=4),
+    value_kw=dict(width=64, heads=4, num_queries=2, head_hidden=128, action_embed=16, ensemble_size=3),
+    stages={k: getattr(CONFIGS["small"], k) for k in ("encoder_train", "wm_train", "prior_train", "value_train")},
+    window=CONFIGS["small"].window)
 
 
 def get_config(name: str, **overrides) -> PipelineConfig:
@@ -427,6 +441,21 @@ def rank_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: Arra
             "w": cat(ix["w_state"], ix["w_instr"], jnp.broadcast_to(w_prog, (n,)))}
 
 
+def contrast_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: Array, n: int) -> dict:
+    """Success states for the listwise instruction loss: n states drawn as ``rank_pair_indices``' positives (uniform
+    over successful (episode, step, instruction)), latents real for the first n - n_im and imagined for the rest,
+    each with all J scene instructions of its episode.
+    -> {"z" [n, N, D], "c" [n, J, 384], "y" [n, J] (success of each instruction there; a row of zeros when nothing
+    in the data succeeds, which ``v_listwise_loss`` skips)}."""
+    k_idx, k_z = jax.random.split(key)
+    ix = rank_pair_indices(k_idx, data["success"], data["valid"], n)
+    ep, t = ix["ep"], ix["t_pos"]
+    n_im = int(round(n * cfg.imagined_fraction)) if wm_params is not None else 0
+    z = latents_at(cfg, data, enc_params, wm_params, ep, t, k_z, n_im)  # [n, N, D]
+    y = data["success"][ep, t].astype(jnp.float32) * (data["success"].any()).astype(jnp.float32)  # [n, J]
+    return {"z": z, "c": data["text"][ep], "y": y}
+
+
 TD_OWN_FRACTION = 0.5  # share of TD windows scored under the episode's own instruction (the rest: uniform of 16)
 
 
@@ -457,6 +486,8 @@ def value_loss_fn(cfg: PipelineConfig):
     ``jvf.value.score``, the ensemble-mean V logit, under every objective: V is trained by each of them.
 
       bce_rank  bce + rank_weight * v_rank: ``value_batch``'s success BCE on V plus its progress pairs.
+      bce_contrast  bce_rank + contrast_weight * ``value_mod.v_listwise_loss`` on ``contrast_batch``: success
+                states, each scored under all 16 scene instructions, its succeeding ones the listwise positives.
       bce       ``value_batch``'s success BCE on V only (seed 4.1).
       rank      -log sigmoid(V(z+, c+) - V(z-, c-)) only, no BCE (seed 4.2), over ``rank_batch``'s pairs: success
                 beats failure under the same instruction; in a success state the succeeding (own) instruction beats
@@ -473,14 +504,20 @@ def value_loss_fn(cfg: PipelineConfig):
 
     def loss_fn(params, batch, key):
         data, enc_params, wm_params = batch["data"], batch["enc"], batch.get("wm")
-        if objective in ("bce_rank", "bce"):
-            b = value_batch(cfg, data, enc_params, wm_params, key, B)
+        if objective in ("bce_rank", "bce_contrast", "bce"):
+            k_b, k_c = jax.random.split(key) if objective == "bce_contrast" else (key, None)
+            b = value_batch(cfg, data, enc_params, wm_params, k_b, B)
             bce = value_mod.bce_loss(params, vcfg, b["bce"])
             metrics = {"bce": bce, "pos_rate": b["bce"]["y"].mean()}
             if objective == "bce":
                 return bce, metrics
             rank = value_mod.v_rank_loss(params, vcfg, b["v_rank"]) * b["v_rank"]["w"]
-            return bce + cfg.rank_weight * rank, dict(metrics, v_rank=rank)
+            total, metrics = bce + cfg.rank_weight * rank, dict(metrics, v_rank=rank)
+            if objective == "bce_contrast":
+                lw = value_mod.v_listwise_loss(params, vcfg, contrast_batch(cfg, data, enc_params, wm_params, k_c,
+                                                                            max(B // 4, 1)))
+                total, metrics = total + cfg.contrast_weight * lw, dict(metrics, listwise=lw)
+            return total, metrics
         if objective == "rank":
             rb = rank_batch(cfg, data, enc_params, wm_params, key, B)
             mask = jnp.broadcast_to(rb["w"][None], (vcfg.ensemble_size,) + rb["w"].shape)  # [E, P]

@@ -44,6 +44,8 @@ optional bootstrap mask ``batch["mask"]`` [E, B] of per-member example weights (
 * ``bce_loss``    {"z": [B,N,D], "c": [B,text_dim], "y": [B]}                     V success classification (4.1)
 * ``reward_loss`` {"z": [B,N,D], "c": [B,text_dim], "y": [B]}                     r per-step event classification
 * ``rank_loss``   {"z","s","c","u_pos","u_neg"} for Q, or {"z_pos","z_neg","c"} for V   preferences (4.2)
+* ``v_listwise_loss`` {"z": [B,N,D], "c": [B,J,text_dim], "y": [B,J]}   a state's succeeding instructions beat
+  the scene's others, listwise (4.2)
 * ``td_loss``     {"z","s","u","c", "z_hat": [B,T',N,D] (T' >= td_horizon)} or a ``rollout_fn``   TD of Q (4.3)
 * ``v_td_components`` {"z": [B,N,D], "c", "z_hat": [B,T',N,D]}   TD of V along imagined rollouts (4.3), see below
 * ``loss``        the weighted sum of the above selected by the config's weights.
@@ -393,6 +395,23 @@ def v_rank_loss(params: Params, cfg: ValueConfig, batch: dict) -> Array:
     c_neg = batch["c_neg"] if "c_neg" in batch else batch["c"]
     diff = v(batch["z_pos"], c_pos) - v(batch["z_neg"], c_neg)  # [E, B]
     return _member_mean(-jax.nn.log_sigmoid(diff), batch.get("mask"))
+
+
+def v_listwise_loss(params: Params, cfg: ValueConfig, batch: dict) -> Array:
+    """Listwise instruction preference in a state: the instructions that succeed there beat all the scene's others
+    at once, -log sum_{j: y_j} softmax_j V(z, c_j), the softmax taken over the J instructions (with one success per
+    state it is the J-way form of "its instruction beats a failing one", every wrong-colour distractor included).
+
+    batch: z [B, N, D], c [B, J, text_dim], y [B, J] in {0, 1} (rows without a success are skipped), optional
+    mask [E, B]. Returns the scalar mean over members of each member's (masked) batch mean.
+    """
+    logits = _batched(lambda z, cs: jax.vmap(lambda c: value(params, cfg, z, c), out_axes=1)(cs), 0, 0)(
+        batch["z"], batch["c"])  # [E, B, J]
+    pos = jnp.asarray(batch["y"]) > 0.5  # [B, J]
+    per = jax.nn.logsumexp(logits, -1) - jax.nn.logsumexp(jnp.where(pos[None], logits, -jnp.inf), -1)  # [E, B]
+    has = jnp.broadcast_to(pos.any(-1)[None], per.shape)
+    mask = has if batch.get("mask") is None else jnp.asarray(batch["mask"]) * has
+    return _member_mean(jnp.where(has, per, 0.0), mask)
 
 
 def rank_loss(params: Params, cfg: ValueConfig, batch: dict) -> Array:
