@@ -7,7 +7,8 @@ Encoder:             linear-probe R^2 (ridge on the flattened frozen tokens) of 
                      block positions and drawer opening, against a random-init encoder of the same architecture.
 Value:               success AUC over every (state, scene instruction) pair, on real latents and on latents imagined
                      by the world model; own-instruction-ranks-first rate in success states; Spearman rho of
-                     V(z_t, c) with t along successful episodes.
+                     V(z_t, c) with t along successful episodes. On request (``value_train``) the same on
+                     training episodes, for the generalisation gap.
 Prior:               min-over-K L2 between K sampled chunks and the true chunk, against K Gaussian CEM-initial
                      samples and K samples of a Gaussian fitted to the data; share of sampled actions within bounds;
                      the same statistic at 1, 2, 5, 10 and 20 flow steps.
@@ -316,6 +317,9 @@ def prior_metrics(f_params, fcfg, enc_params, ecfg, held: dict, *, K: int = 64, 
     return out
 
 
+TRAIN_FIT_EPISODES = 20  # "value_train": how many training episodes (the first ones) are scored
+
+
 def evaluate(ckpt: str, data_dir: str, *, text_table: str | None = None, what=("wm", "probe", "value", "prior"),
              seed: int = 0) -> dict:
     from jvf import data as data_mod
@@ -348,6 +352,14 @@ def evaluate(ckpt: str, data_dir: str, *, text_table: str | None = None, what=("
         v_params, vcfg = pipeline.load_stage(ckpt, "value")
         out["value"] = value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held, H=vcfg.horizon,
                                      seed=seed)
+    if "value_train" in what and pipeline.stage_done(pipeline.Path(ckpt), "value"):
+        # The same metrics on training episodes (real latents only): the gap to the held-out ones is overfitting.
+        print(f"[jvf] evaluate: value on {min(TRAIN_FIT_EPISODES, len(train_eps))} training episodes", flush=True)
+        v_params, vcfg = pipeline.load_stage(ckpt, "value")
+        tr = pipeline.load_device_data(ds, train_eps[:TRAIN_FIT_EPISODES], embed)
+        out["value_train_episodes"] = value_metrics(v_params, vcfg, None, None, enc_params, ecfg, tr,
+                                                    H=vcfg.horizon, seed=seed)
+        out["value_train_episodes"]["episodes"] = int(min(TRAIN_FIT_EPISODES, len(train_eps)))
     if "prior" in what and pipeline.stage_done(pipeline.Path(ckpt), "prior"):
         print("[jvf] evaluate: prior", flush=True)
         f_params, fcfg = pipeline.load_stage(ckpt, "prior")
@@ -363,7 +375,9 @@ def main(argv=None) -> int:
     ap.add_argument("--data", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--text-table", default=None)
-    ap.add_argument("--what", default="wm,probe,value,prior")
+    ap.add_argument("--what", default="wm,probe,value,prior",
+                    help="any of wm, probe, value, prior, and value_train (the value metrics on the first "
+                         f"{TRAIN_FIT_EPISODES} training episodes, real latents: the train/held-out gap)")
     ap.add_argument("--update-manifest", action="store_true",
                     help="also record the metrics under 'evaluation' in the checkpoint's manifest.json")
     args = ap.parse_args(argv)

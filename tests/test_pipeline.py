@@ -87,8 +87,10 @@ def test_corrupt_stage_checkpoint_is_named(tiny_run, tmp_path):
 
 def test_offline_metrics_run_on_heldout(tiny_run):
     ds, out, cfg, _ = tiny_run
-    res = evaluate.evaluate(str(out), str(ds), what=("wm", "value", "prior"))
+    res = evaluate.evaluate(str(out), str(ds), what=("wm", "value", "prior", "value_train"))
     assert res["heldout_episodes"] == 1
+    fit = res["value_train_episodes"]  # training episodes, real latents only
+    assert fit["episodes"] >= 1 and fit["states"] > 0 and "auc_imagined" not in fit
     h1 = res["world_model"]["h1"]
     assert h1["model_l1"] > 0 and h1["copy_last_l1"] >= 0
     assert 0.0 <= res["prior"]["flow_steps"]["10"]["in_bounds"] <= 1.0
