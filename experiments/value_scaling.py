@@ -53,7 +53,10 @@ def markdown(res: dict) -> str:
               "trained on (the first rows' fewer episodes are among them).", ""]
     if res.get("full_size_reproduces_shipped") is not None:
         lines.append(f"The row with every training episode vs the shipped value stage: max |param difference| = "
-                     f"{res['full_size_max_param_diff_vs_shipped']:.3g}.")
+                     f"{res['full_size_max_param_diff_vs_shipped']:.3g}"
+                     + (f" (instruction embeddings from the table {res['text_table']}, whose float rounding differs "
+                        "from the live MiniLM a pipeline run without --text-table used)." if res.get("text_table")
+                        else "."))
     if res.get("git_dirty_files"):
         lines.append(f"Uncommitted tracked files at run time: {', '.join(res['git_dirty_files'])}.")
     return "\n".join(lines) + "\n"
@@ -121,7 +124,8 @@ def main(argv=None) -> int:
     res = {"provenance": dict(provenance(), command="python -m experiments.value_scaling " + " ".join(argv)),
            "ckpt": args.ckpt, "data": args.data, "config": cfg.name, "objective": cfg.value_objective,
            "steps": cfg.value_train.steps, "batch": cfg.value_train.batch, "train_episodes": int(len(train_eps)),
-           "heldout_episodes": int(len(held_eps)), "train_fit_episodes": n_fit, "git_dirty_files": _dirty_files(),
+           "heldout_episodes": int(len(held_eps)), "train_fit_episodes": n_fit, "text_table": args.text_table,
+           "git_dirty_files": _dirty_files(),
            "rows": rows}
     if full_params is not None and pipeline.stage_done(pipeline.Path(args.ckpt), "value"):
         try:

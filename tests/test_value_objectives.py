@@ -29,7 +29,7 @@ def _frozen_copy(src: Path, dst: Path) -> Path:
     return dst
 
 
-@pytest.mark.parametrize("objective", ["rank", "td"])
+@pytest.mark.parametrize("objective", ["rank", "td", "bce_contrast"])
 def test_objective_trains_the_value_stage(tiny_run, tmp_path, objective):
     ds, out, cfg, _ = tiny_run
     dst = _frozen_copy(out, tmp_path / "drawer")
@@ -37,8 +37,9 @@ def test_objective_trains_the_value_stage(tiny_run, tmp_path, objective):
     man = pipeline.run("drawer", ds, dst, c, stages=["value"], progress=False, command="test")
     m = man["stages"]["value"]["metrics"]
     assert m["steps_done"] == 4 and all(np.isfinite(v) for v in m.values()), m
-    want = {"rank": {"v_rank", "valid_pairs"}, "td": {"reward", "v_td", "q_td", "cql", "v_target_mean"}}[objective]
-    assert want <= set(m) and "bce" not in m
+    want = {"rank": {"v_rank", "valid_pairs"}, "td": {"reward", "v_td", "q_td", "cql", "v_target_mean"},
+            "bce_contrast": {"bce", "v_rank", "listwise"}}[objective]
+    assert want <= set(m) and ("bce" in m) == (objective == "bce_contrast")
     assert man["configs"]["fields"]["value_objective"] == objective
     assert set(man["stages"]) == {"value"}
     params, _ = pipeline.load_stage(dst, "value", c.value)
@@ -60,7 +61,7 @@ def test_cli_flag_round_trips_and_another_objective_is_refused(tiny_run, tmp_pat
     assert pipeline.main(argv + ["--value-objective", "rank"]) == 2
     assert "differs in value_objective" in capsys.readouterr().err
     assert pipeline.main(argv + ["--value-objective", "mse"]) == 2
-    assert "unknown value objective 'mse'; choose one of bce_rank, bce, rank, td" in capsys.readouterr().err
+    assert "unknown value objective 'mse'; choose one of bce_rank, bce_contrast, bce, rank, td" in capsys.readouterr().err
 
 
 def test_unknown_objective_is_a_clear_error(tiny_run):
@@ -177,3 +178,24 @@ def test_manifests_from_before_the_td_margin_read_as_they_were_trained():
         if objective == "bce_rank":
             stored["fields"].pop("value_objective")
         assert pipeline.config_mismatch(stored, cfg) == want
+
+
+def test_value_scaling_full_size_reproduces_the_pipeline_value_stage(tiny_run, tmp_path, capsys):
+    from experiments import value_scaling
+
+    ds, out, _, _ = tiny_run
+    from jvf import data as data_mod
+
+    n_train = len(pipeline.split_episodes(len(data_mod.Dataset(ds)), pipeline.get_config("tiny").heldout_fraction)[0])
+    res_path = tmp_path / "scaling.json"
+    argv = ["--ckpt", str(out), "--data", str(ds), "--out", str(res_path)]
+    assert value_scaling.main(argv + ["--sizes", f"1,{n_train}"]) == 0
+    res = json.loads(res_path.read_text())
+    assert [r["n"] for r in res["rows"]] == [1, n_train]
+    assert res["full_size_reproduces_shipped"] is True  # same data, config and key as the pipeline's value stage
+    for r in res["rows"]:  # (the one synthetic held-out episode may lack positives: its AUC can be NaN)
+        assert set(value_scaling.KEYS) <= set(r["heldout"]) and 0.0 <= r["train_episodes"]["auc_real"] <= 1.0
+    assert (tmp_path / "scaling.md").read_text().count("episodes |") == 2
+    capsys.readouterr()
+    assert value_scaling.main(argv + ["--sizes", f"0,{n_train + 1}"]) == 2
+    assert "outside 1.." in capsys.readouterr().err
