@@ -189,13 +189,13 @@ def test_value_scaling_full_size_reproduces_the_pipeline_value_stage(tiny_run, t
     n_train = len(pipeline.split_episodes(len(data_mod.Dataset(ds)), pipeline.get_config("tiny").heldout_fraction)[0])
     res_path = tmp_path / "scaling.json"
     argv = ["--ckpt", str(out), "--data", str(ds), "--out", str(res_path)]
-    assert value_scaling.main(argv + ["--sizes", f"1,{n_train}"]) == 0
+    assert value_scaling.main(argv + ["--sizes", str(n_train)]) == 0  # one size: every row costs a training run
     res = json.loads(res_path.read_text())
-    assert [r["n"] for r in res["rows"]] == [1, n_train]
+    assert [r["n"] for r in res["rows"]] == [n_train]
     assert res["full_size_reproduces_shipped"] is True  # same data, config and key as the pipeline's value stage
     for r in res["rows"]:  # (the one synthetic held-out episode may lack positives: its AUC can be NaN)
         assert set(value_scaling.KEYS) <= set(r["heldout"]) and 0.0 <= r["train_episodes"]["auc_real"] <= 1.0
-    assert (tmp_path / "scaling.md").read_text().count("episodes |") == 2
+    assert (tmp_path / "scaling.md").read_text().count(f"| {n_train} episodes |") == 1
     capsys.readouterr()
     assert value_scaling.main(argv + ["--sizes", f"0,{n_train + 1}"]) == 2
     assert "outside 1.." in capsys.readouterr().err
