@@ -112,3 +112,18 @@ def test_fallback_and_nonfinite_scores_are_logged_without_nans(result, tmp_path)
         return [x] if isinstance(x, float) else []
 
     assert all(np.isfinite(floats(m.data)).all() for msgs in ep.messages.values() for m in msgs)
+
+
+def test_guidance_check_alpha_zero_is_select(tiny_run, tmp_path):
+    """Guided with alpha = 0 proposes exactly select's prior samples on the same key (the guided path adds nothing
+    else); the experiment script records it."""
+    import json
+
+    from experiments import guidance_check
+
+    ds, ckpt, _, _ = tiny_run
+    out = tmp_path / "gc.json"
+    assert guidance_check.main(["--ckpt", str(ckpt), "--data", str(ds), "--alphas", "0", "--K", "4", "--states", "2",
+                                "--out", str(out)]) == 0
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["chunks_equal_select"] is True and row["gain_mean"] == 0.0
