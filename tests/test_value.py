@@ -303,7 +303,8 @@ def test_listwise_loss_hand_computed(params, const_params):
     lg = np.moveaxis(np.asarray(logits, np.float64), -1, 0)  # [E, B, 3]
     assert np.ptp(lg, -1).max() > 1e-3  # the instructions score differently, so the softmax is not trivial
     lse = lambda a: np.log(np.exp(a).sum(-1))  # noqa: E731
-    per = lse(lg) - lse(np.where(LW_Y[None] > 0, lg, -np.inf))  # [E, B], inf where no success
+    with np.errstate(divide="ignore"):  # log(0) = -inf in the rows without a success, which are skipped
+        per = lse(lg) - lse(np.where(LW_Y[None] > 0, lg, -np.inf))  # [E, B], inf where no success
     rows = LW_Y.any(-1)
     np.testing.assert_allclose(lw, per[:, rows].mean(), rtol=1e-5)
     m = mask * rows[None]
