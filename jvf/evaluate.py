@@ -81,7 +81,7 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     d = 1 + z * z / n
     c = (p + z * z / (2 * n)) / d
     h = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return (float(c - h), float(c + h))
+    return (max(0.0, float(c - h)), min(1.0, float(c + h)))  # clipped: k = 0 or n gives c - h = -1e-17 or so
 
 
 RIDGE_LAMBDAS = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)  # the probe's grid, in units of the train-set size

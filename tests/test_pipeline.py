@@ -106,6 +106,8 @@ def test_statistics_against_hand_computed_cases():
     assert evaluate.spearman(np.arange(5), -np.arange(5)) == pytest.approx(-1.0)
     lo, hi = evaluate.wilson(8, 8)
     assert lo == pytest.approx(0.6756, abs=1e-3) and hi == pytest.approx(1.0)
+    assert all(0.0 <= b <= 1.0 for k in range(6) for b in evaluate.wilson(k, 5))  # 0/5 gave -2.8e-17 before
+    assert evaluate.wilson(0, 5)[0] == 0.0 and evaluate.wilson(0, 5)[1] == pytest.approx(0.4345, abs=1e-3)
     x = np.random.default_rng(0).normal(size=(200, 5))
     y = x @ np.array([[1.0], [2.0], [0.0], [-1.0], [0.5]])
     assert evaluate.ridge_r2(x[:150], y[:150], x[150:], y[150:], lam=1e-6)[0] == pytest.approx(1.0, abs=1e-4)
