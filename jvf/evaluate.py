@@ -347,15 +347,15 @@ def evaluate(ckpt: str, data_dir: str, *, text_table: str | None = None, what=("
         n_tr = min(8192, int(np.asarray(ds.valid_steps[train_eps]).sum()))
         tr = pipeline.load_device_data(ds, train_eps[: max(1, min(len(train_eps), 400))], embed)
         out["probe"] = probe_metrics(enc_params, ecfg, tr, held, n_train=max(64, n_tr), n_test=2048, seed=seed)
+    if any(w in what for w in ("value", "value_train")) and pipeline.stage_done(pipeline.Path(ckpt), "value"):
+        v_params, vcfg = pipeline.load_stage(ckpt, "value")
     if "value" in what and pipeline.stage_done(pipeline.Path(ckpt), "value"):
         print("[jvf] evaluate: value", flush=True)
-        v_params, vcfg = pipeline.load_stage(ckpt, "value")
         out["value"] = value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held, H=vcfg.horizon,
                                      seed=seed)
     if "value_train" in what and pipeline.stage_done(pipeline.Path(ckpt), "value"):
         # The same metrics on training episodes (real latents only): the gap to the held-out ones is overfitting.
         print(f"[jvf] evaluate: value on {min(TRAIN_FIT_EPISODES, len(train_eps))} training episodes", flush=True)
-        v_params, vcfg = pipeline.load_stage(ckpt, "value")
         tr = pipeline.load_device_data(ds, train_eps[:TRAIN_FIT_EPISODES], embed)
         out["value_train_episodes"] = value_metrics(v_params, vcfg, None, None, enc_params, ecfg, tr,
                                                     H=vcfg.horizon, seed=seed)

@@ -445,15 +445,14 @@ def contrast_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: 
     """Success states for the listwise instruction loss: n states drawn as ``rank_pair_indices``' positives (uniform
     over successful (episode, step, instruction)), latents real for the first n - n_im and imagined for the rest,
     each with all J scene instructions of its episode.
-    -> {"z" [n, N, D], "c" [n, J, 384], "y" [n, J] (success of each instruction there; a row of zeros when nothing
+    -> {"z" [n, N, D], "c" [n, J, 384], "y" [n, J] (success of each instruction there; rows of zeros when nothing
     in the data succeeds, which ``v_listwise_loss`` skips)}."""
     k_idx, k_z = jax.random.split(key)
     ix = rank_pair_indices(k_idx, data["success"], data["valid"], n)
     ep, t = ix["ep"], ix["t_pos"]
     n_im = int(round(n * cfg.imagined_fraction)) if wm_params is not None else 0
     z = latents_at(cfg, data, enc_params, wm_params, ep, t, k_z, n_im)  # [n, N, D]
-    y = data["success"][ep, t].astype(jnp.float32) * (data["success"].any()).astype(jnp.float32)  # [n, J]
-    return {"z": z, "c": data["text"][ep], "y": y}
+    return {"z": z, "c": data["text"][ep], "y": data["success"][ep, t].astype(jnp.float32)}  # y [n, J]
 
 
 TD_OWN_FRACTION = 0.5  # share of TD windows scored under the episode's own instruction (the rest: uniform of 16)
