@@ -34,6 +34,14 @@ def main(argv=None) -> int:
     ap.add_argument("--guidance", type=float, default=0.002, help="alpha of guided sampling (raw action units)")
     ap.add_argument("--candidate-batch", type=int, default=None,
                     help="guided only: candidates guided at once per env (bounds memory; same plan)")
+    ap.add_argument("--guide-schedule", default="constant", choices=("constant", "linear", "cosine"),
+                    help="guided: alpha(tau) = --guidance times this ramp (jvf.flow.AlphaSchedule)")
+    ap.add_argument("--guide-dims", default="all", choices=("all", "xyz", "xyz_gripper"),
+                    help="guided: the action dimensions the guidance gradient moves")
+    ap.add_argument("--at-clean-estimate", action="store_true",
+                    help="guided: take the value gradient at the flow's clean estimate (through the flow network)")
+    ap.add_argument("--disagreement-penalty", type=float, default=0.0,
+                    help="select and guided: score minus this times the value ensemble's disagreement")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--text-table", default=None)
     ap.add_argument("--log-dir", default=None, help="also write one MCAP log per episode here")
@@ -56,7 +64,10 @@ def main(argv=None) -> int:
                               "language_split": args.language_split, "ckpt": args.ckpt, "results": results})
 
     for planner in [p for p in args.planners.split(",") if p]:
-        kw = {"guidance": args.guidance, "candidate_batch": args.candidate_batch} if planner == "guided" else {}
+        kw = {"disagreement_penalty": args.disagreement_penalty} if planner in ("select", "guided") else {}
+        if planner == "guided":
+            kw.update(guidance=args.guidance, candidate_batch=args.candidate_batch, guide_schedule=args.guide_schedule,
+                      guide_dims=args.guide_dims, at_clean_estimate=args.at_clean_estimate)
         try:
             agent = mpc.load_agent(args.ckpt, planner, K=args.K, **kw)
         except (mpc.AgentError, ValueError) as e:

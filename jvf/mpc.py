@@ -62,14 +62,21 @@ class Agent:
 
 
 def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, guidance: float = 1.0,
-                   objective: str = "terminal", candidate_batch: int | None = None):
+                   objective: str = "terminal", candidate_batch: int | None = None, guide_schedule: str = "constant",
+                   guide_dims: str = "all", at_clean_estimate: bool = False, disagreement_penalty: float = 0.0):
     """The default config of each planner at horizon H (CEM: V-JEPA 2-AC's scheme with the value objective).
-    candidate_batch: guided only, candidates guided at once (memory bound; see GuidedConfig)."""
+    Guided only: candidate_batch (candidates guided at once, a memory bound), guide_schedule (jvf.flow.AlphaSchedule
+    kind with scale ``guidance``), guide_dims, at_clean_estimate; see GuidedConfig. disagreement_penalty: select and
+    guided (both guidance and selection)."""
     if planner == "select":
-        return planners.SelectConfig(K=K, H=H, objective=objective)
+        return planners.SelectConfig(K=K, H=H, objective=objective, disagreement_penalty=disagreement_penalty)
     if planner == "guided":
-        return planners.GuidedConfig(K=K, H=H, alpha_schedule=float(guidance), objective=objective,
-                                     candidate_batch=candidate_batch)
+        from jvf.flow import AlphaSchedule
+
+        alpha = float(guidance) if guide_schedule == "constant" else AlphaSchedule(guide_schedule, float(guidance))
+        return planners.GuidedConfig(K=K, H=H, alpha_schedule=alpha, objective=objective,
+                                     candidate_batch=candidate_batch, guide_dims=guide_dims,
+                                     at_clean_estimate=at_clean_estimate, disagreement_penalty=disagreement_penalty)
     if planner == "cem":
         return planners.CEMConfig(K=K, H=H, iterations=iterations, elites=max(1, K // 8), objective=objective)
     raise AgentError(f"unknown planner {planner!r}; choose one of {', '.join(PLANNERS)}")

@@ -456,3 +456,34 @@ def test_episode_path_and_logging_sample(tmp_path):
     assert picks != [logs.sampled_for_logging(i, 0.1, seed=4) for i in range(4000)]  # the seed matters
     assert not any(logs.sampled_for_logging(i, 0.0) for i in range(500))
     assert all(logs.sampled_for_logging(i, 1.0) for i in range(500))
+
+
+def test_plan_log_summary_reads_what_was_logged(tmp_path):
+    """experiments.plan_log_summary: each field is computed from a hand-written planning log with known numbers."""
+    import json as _json
+
+    from experiments import plan_log_summary
+
+    folder = tmp_path / "run"
+    folder.mkdir()
+    states = np.array([[0.45, 0.0, 0.2, 0, 0, 0, 1.0], [0.58, -0.02, 0.1, 0, 0, 0, 0.3],
+                       [0.50, 0.01, 0.1, 0, 0, 0, 0.2]], np.float32)  # [3, 7]
+    actions = np.array([[0.01, -0.02, 0.03, 0, 0, 0, -1], [-0.03, 0.0, 0.0, 0, 0, 0, -1]], np.float32)  # [2, 7]
+    with EpisodeLogWriter(folder / "plan-drawer-train-000000.mcap",
+                          info={"env": "drawer", "split": "train", "source": "plan", "reset_key": [0, 1]}) as w:
+        w.write_instruction({"task": "open_drawer"}, "open the drawer")
+        for t in range(2):
+            w.write_step(t, state=states[t], action=actions[t],
+                         plan={"planner": "select", "candidate_values": [1.0, 3.0, 2.0, 0.0], "chosen": 1 + t,
+                               "predicted_values": [0.0], "latency_ms": 1.0})
+        w.write_step(2, state=states[2], success=True)
+    out = tmp_path / "s.json"
+    assert plan_log_summary.main([f"a={folder}", "--out", str(out)]) == 0
+    ep = _json.loads(out.read_text())["runs"]["a"]["episodes"][0]
+    assert ep["success"] is True and ep["steps"] == 3
+    assert ep["final_chosen_score"] == 2.0  # the last plan chose index 2
+    assert ep["candidate_spread_median"] == pytest.approx(3.0 - 1.5)  # best minus median of [1, 3, 2, 0]
+    assert ep["min_gripper"] == pytest.approx(0.2) and ep["ee_y_abs_max"] == pytest.approx(0.02)
+    assert ep["ee_x_travel"] == pytest.approx(0.08) and ep["action_xyz_mean_abs"] == pytest.approx(0.015)
+    assert (tmp_path / "s.md").exists()
+    assert plan_log_summary.main([f"a={tmp_path / 'empty'}", "--out", str(out)]) == 2  # no logs: a clear error

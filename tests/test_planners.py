@@ -184,6 +184,45 @@ def test_guided_gradient_matches_finite_difference(runs):
     assert np.abs(g).max() > 0.1  # not trivially zero
 
 
+def test_guide_fn_dims_and_disagreement_penalty():
+    """guide_dims moves only the named action dimensions (same objective value, zero gradient elsewhere); the
+    disagreement penalty enters the guidance objective exactly as it enters selection."""
+    def rot_rollout(p, z, s, u):  # the rotation deltas u[:, 3:5] move z too, so "all" has gradient there
+        return toy_rollout(p, z, s, u.at[:, :2].add(u[:, 3:5]))
+
+    def spread(p, z, goal):  # a stand-in for the ensemble disagreement at the end state
+        return jnp.sum(z ** 2)
+
+    models = P.Models(PARAMS, rot_rollout, toy_terminal, None, toy_propose, toy_guided_propose, spread)
+    u = 0.1 * jax.random.normal(KEY, (H, 7))
+    g_all = jax.grad(guided.make_guide_fn(models, "terminal", OBS, TARGET))(u, 0.0)
+    fn_xyz = guided.make_guide_fn(models, "terminal", OBS, TARGET, guide_dims="xyz")
+    g_xyz = jax.grad(fn_xyz)(u, 0.0)
+    assert np.abs(np.asarray(g_all[:, 3:5])).min() > 1e-3  # the rotation dims do matter here
+    np.testing.assert_allclose(np.asarray(g_xyz[:, :3]), np.asarray(g_all[:, :3]), rtol=1e-6)
+    assert np.all(np.asarray(g_xyz[:, 3:]) == 0.0)
+    g_grip = jax.grad(guided.make_guide_fn(models, "terminal", OBS, TARGET, guide_dims="xyz_gripper"))(u, 0.0)
+    assert np.all(np.asarray(g_grip[:, 3:6]) == 0.0)
+    assert float(fn_xyz(u, 0.0)) == float(guided.make_guide_fn(models, "terminal", OBS, TARGET)(u, 0.0))
+    lam = 0.7
+    fn_pen = guided.make_guide_fn(models, "terminal", OBS, TARGET, disagreement_penalty=lam)
+    z_end = rot_rollout(PARAMS, Z0, S0, u)[-1]
+    np.testing.assert_allclose(float(fn_pen(u, 0.0)), float(toy_terminal(PARAMS, z_end, TARGET) - lam * spread(
+        PARAMS, z_end, TARGET)), rtol=1e-6)
+    ref = jax.grad(lambda v: toy_terminal(PARAMS, rot_rollout(PARAMS, Z0, S0, v)[-1], TARGET)
+                   - lam * spread(PARAMS, rot_rollout(PARAMS, Z0, S0, v)[-1], TARGET))(u)
+    np.testing.assert_allclose(np.asarray(jax.grad(fn_pen)(u, 0.0)), np.asarray(ref), rtol=1e-5, atol=1e-7)
+    # the planner scores its candidates with the same penalised objective it guided with
+    cfg = dataclasses.replace(GUI, disagreement_penalty=lam, guide_dims="xyz")
+    chunk, _, info = guided.plan(cfg, models, {}, OBS, TARGET, KEY)
+    c = int(info["chosen"])
+    np.testing.assert_allclose(float(info["scores"][c]), float(fn_pen(chunk, 0.0)), rtol=1e-5)
+    with pytest.raises(ValueError, match="guide_dims"):
+        dataclasses.replace(GUI, guide_dims="rotation")
+    with pytest.raises(ValueError, match="needs models.disagreement"):
+        guided.make_guide_fn(MODELS, "terminal", OBS, TARGET, disagreement_penalty=1.0)
+
+
 def test_nan_candidates_never_chosen():
     chunk, _, info = select.plan(SEL, NAN_MODELS, {}, OBS, TARGET, KEY)
     sc = np.asarray(info["scores"])

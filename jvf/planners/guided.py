@@ -1,7 +1,10 @@
 """Guided sampling (Ours-B): K samples from ``models.guided_propose`` steered by
 guide_fn(u, tau) = objective(rollout(z, s, u)) (gradient through world model and value; the proposer replaces
 non-finite gradients by zero, as jvf.flow.sample_guided does), then NaN-safe selection among the K exactly as in
-``select``. planner_state passes through. info adds "guide_grad" [S, H, 7] (the chosen sample's gradients, if the
+``select``. The guidance objective is the selection score itself: with disagreement_penalty > 0 it is
+objective - penalty * ensemble disagreement at the imagined end state, so guidance cannot buy score by moving into
+states where the value members disagree. guide_dims limits the gradient to some action dimensions ("xyz": the
+translation deltas; "xyz_gripper": those and the gripper command); the others follow the prior's flow unchanged. planner_state passes through. info adds "guide_grad" [S, H, 7] (the chosen sample's gradients, if the
 proposer reports "grad"), "guide_u_tau" [S, H, 7] (the points they were taken at) and "num_nonfinite" (summed over K, if reported).
 """
 from __future__ import annotations
@@ -19,6 +22,10 @@ from jvf.planners.select import score_candidates
 Array = jax.Array
 
 
+# Action dimensions the guidance gradient may move (the action is [dx, dy, dz, droll, dpitch, dyaw, gripper]).
+GUIDE_DIMS = {"all": tuple(range(common.ACTION_DIM)), "xyz": (0, 1, 2), "xyz_gripper": (0, 1, 2, 6)}
+
+
 @dataclasses.dataclass(frozen=True)
 class GuidedConfig:
     K: int = 16
@@ -29,6 +36,7 @@ class GuidedConfig:
     temperature: float | None = None
     disagreement_penalty: float = 0.0
     objective: str = "terminal"  # used both for guidance and for the final selection ("image" works too)
+    guide_dims: str = "all"  # "all" | "xyz" | "xyz_gripper": the action dimensions the guidance gradient moves
     # Candidates guided at once (None: all K in one vmap). Each candidate's guidance backpropagates through the
     # world model at every flow step, so memory grows with K; at the default config guided K=256 in one vmap asks
     # for 63 GiB. A batch runs the K as lax.map over K/candidate_batch groups: same samples, bounded memory.
@@ -44,6 +52,10 @@ class GuidedConfig:
             raise ValueError(f"temperature must be None or > 0, got {self.temperature}")
         if self.objective not in common.OBJECTIVES:
             raise ValueError(f"objective must be one of {common.OBJECTIVES}, got {self.objective!r}")
+        if self.guide_dims not in GUIDE_DIMS:
+            raise ValueError(f"guide_dims must be one of {tuple(GUIDE_DIMS)}, got {self.guide_dims!r}")
+        if self.disagreement_penalty < 0:
+            raise ValueError("disagreement_penalty must be >= 0")
         hash(self.alpha_schedule)  # must be static
 
 
@@ -51,10 +63,26 @@ def init_state(cfg: GuidedConfig) -> dict:
     return {}
 
 
-def make_guide_fn(models: common.Models, objective: str, obs: dict, goal):
-    """-> guide_fn(u [H, 7], tau []) -> [] = objective(rollout(z, s, u)) (tau unused)."""
+def make_guide_fn(models: common.Models, objective: str, obs: dict, goal, *, disagreement_penalty: float = 0.0,
+                  guide_dims: str = "all"):
+    """-> guide_fn(u [H, 7], tau []) -> [] = objective(rollout(z, s, u)) - disagreement_penalty * disagreement(z_hat_H)
+    (tau unused). Dimensions outside guide_dims enter through stop_gradient: same value, zero gradient."""
     f = common.objective_fn(models, objective, goal)
-    return lambda u, tau: f(models.rollout(models.params, obs["z"], obs["s"], u)).astype(jnp.float32)
+    if disagreement_penalty > 0 and models.disagreement is None:
+        raise ValueError("disagreement_penalty > 0 needs models.disagreement")
+    dims = GUIDE_DIMS[guide_dims]
+    mask = jnp.zeros((common.ACTION_DIM,), jnp.float32).at[jnp.asarray(dims)].set(1.0)  # [7]
+
+    def guide_fn(u, tau):
+        if len(dims) < common.ACTION_DIM:
+            u = mask * u + (1.0 - mask) * jax.lax.stop_gradient(u)  # [H, 7]
+        z_hat = models.rollout(models.params, obs["z"], obs["s"], u)  # [H, N, D]
+        q = f(z_hat).astype(jnp.float32)
+        if disagreement_penalty > 0:
+            q = q - disagreement_penalty * models.disagreement(models.params, z_hat[-1], goal).astype(jnp.float32)
+        return q
+
+    return guide_fn
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -62,7 +90,8 @@ def plan(cfg: GuidedConfig, models: common.Models, planner_state: dict, obs: dic
     common.check_obs(obs)
     if models.guided_propose is None:
         raise ValueError("guided needs models.guided_propose")
-    guide_fn = make_guide_fn(models, cfg.objective, obs, goal)
+    guide_fn = make_guide_fn(models, cfg.objective, obs, goal, disagreement_penalty=cfg.disagreement_penalty,
+                             guide_dims=cfg.guide_dims)
     k_prop, k_sel = jax.random.split(key)
     keys = jax.random.split(k_prop, cfg.K)
     def propose(k):  # one candidate: [H, 7] and its guidance info
