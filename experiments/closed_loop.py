@@ -31,10 +31,11 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=100)
     ap.add_argument("--K", type=int, default=64)
     ap.add_argument("--execute", type=int, default=2)
-    ap.add_argument("--guidance", type=float, default=0.002, help="alpha of guided sampling (raw action units)")
+    ap.add_argument("--guidance", type=float, default=mpc.GUIDE_ALPHA,
+                    help="scale of guided sampling's alpha (raw action units)")
     ap.add_argument("--candidate-batch", type=int, default=None,
                     help="guided only: candidates guided at once per env (bounds memory; same plan)")
-    ap.add_argument("--guide-schedule", default="constant", choices=("constant", "linear", "cosine"),
+    ap.add_argument("--guide-schedule", default=mpc.GUIDE_SCHEDULE, choices=("constant", "linear", "cosine"),
                     help="guided: alpha(tau) = --guidance times this ramp (jvf.flow.AlphaSchedule)")
     ap.add_argument("--guide-dims", default="all", choices=("all", "xyz", "xyz_gripper"),
                     help="guided: the action dimensions the guidance gradient moves")

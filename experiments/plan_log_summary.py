@@ -4,8 +4,9 @@
         --out experiments/results/guided_diagnosis_drawer_cpu.json
 
 Each argument is LABEL=FOLDER, a folder of ``plan-*.mcap`` episode logs (``experiments.closed_loop --log-dir`` or
-``python -m jvf.plan --log``). Per episode, from the logs alone (no JAX, no checkpoints):
-  success, steps                 the logged outcome;
+``python -m jvf.plan --log``). Per run: successes / episodes with the 95% Wilson interval. Per episode, from the logs
+alone (no checkpoints, no simulation):
+  success, steps                 the logged outcome (steps: executed actions);
   final_chosen_score             the chosen candidate's predicted score at the last plan (the value's logit);
   candidate_spread_median        median over plans of (best - median) candidate score: how much selection can choose;
   min_gripper                    the smallest gripper opening s[6] (about 0 means the fingers closed on nothing);
@@ -24,6 +25,7 @@ import sys
 import numpy as np
 
 from experiments.common import provenance, write_json
+from jvf.evaluate import wilson
 from jvf.logs import LogError, read_log
 
 FIELDS = ("success", "steps", "final_chosen_score", "candidate_spread_median", "min_gripper", "ee_y_abs_max",
@@ -43,7 +45,7 @@ def episode_summary(path: str) -> dict:
     return {
         "file": os.path.basename(path),
         "success": bool(log.success),
-        "steps": int(log.num_steps),
+        "steps": int(len(acts)),
         "final_chosen_score": float(scores[-1][int(plans[-1]["chosen"])]) if int(plans[-1]["chosen"]) >= 0 else None,
         "candidate_spread_median": float(np.median([s.max() - np.median(s) for s in scores])),
         "min_gripper": float(st[:, 6].min()),
@@ -71,13 +73,17 @@ def main(argv=None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 2
         means = {k: float(np.mean([e[k] for e in eps if e[k] is not None])) for k in FIELDS}
-        out["runs"][label] = {"folder": folder, "episodes": eps, "mean": means}
+        k = sum(e["success"] for e in eps)
+        out["runs"][label] = {"folder": folder, "successes": k, "wilson95": list(wilson(k, len(eps))),
+                              "episodes": eps, "mean": means}
     write_json(args.out, out)
     lines = [f"Closed-loop log summary. Made by `python -m experiments.plan_log_summary {' '.join(args.runs)} "
              f"--out {args.out}` at {out['provenance']['git_revision']}. Means over each run's episodes.", "",
-             "| run | episodes | " + " | ".join(FIELDS) + " |", "|---|---|" + "---|" * len(FIELDS)]
+             "| run | successes (95% Wilson) | " + " | ".join(FIELDS[1:]) + " |", "|---|---|" + "---|" * (len(FIELDS) - 1)]
     for label, r in out["runs"].items():
-        lines.append(f"| {label} | {len(r['episodes'])} | " + " | ".join(f"{r['mean'][k]:.3g}" for k in FIELDS) + " |")
+        lo, hi = r["wilson95"]
+        lines.append(f"| {label} | {r['successes']}/{len(r['episodes'])} ({lo:.2f}-{hi:.2f}) | "
+                     + " | ".join(f"{r['mean'][k]:.3g}" for k in FIELDS[1:]) + " |")
     md = os.path.splitext(args.out)[0] + ".md"
     with open(md + ".tmp", "w") as f:
         f.write("\n".join(lines) + "\n")

@@ -61,8 +61,16 @@ class Agent:
         return self.planner_cfg.H
 
 
-def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, guidance: float = 1.0,
-                   objective: str = "terminal", candidate_batch: int | None = None, guide_schedule: str = "constant",
+# Guided defaults: alpha(tau) = GUIDE_ALPHA * tau (raw action units), no guidance at the noise end of the flow. On the
+# CPU drawer closed loop (K=16, 5-episode runs) this ramp succeeded in 8/10 episodes; a constant 0.0005 in 0/5 and a
+# constant 0.002 in 0/25 (experiments/results/guided_variants_drawer_cpu.md).
+GUIDE_ALPHA = 0.0005
+GUIDE_SCHEDULE = "linear"
+
+
+def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, guidance: float = GUIDE_ALPHA,
+                   objective: str = "terminal", candidate_batch: int | None = None,
+                   guide_schedule: str = GUIDE_SCHEDULE,
                    guide_dims: str = "all", at_clean_estimate: bool = False, disagreement_penalty: float = 0.0):
     """The default config of each planner at horizon H (CEM: V-JEPA 2-AC's scheme with the value objective).
     Guided only: candidate_batch (candidates guided at once, a memory bound), guide_schedule (jvf.flow.AlphaSchedule

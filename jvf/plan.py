@@ -38,7 +38,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--language-split", default="heldout_paraphrase", help="train | heldout_paraphrase")
     ap.add_argument("--K", type=int, default=None, help="candidates per plan (default 64 on GPU, 16 on CPU)")
     ap.add_argument("--h", type=int, default=2, help="actions of each chunk executed before re-planning")
-    ap.add_argument("--guidance", type=float, default=0.002, help="guided planner's alpha (raw action units)")
+    ap.add_argument("--guidance", type=float, default=None,
+                    help="guided planner's alpha scale in raw action units (default jvf.mpc.GUIDE_ALPHA, 0.0005; "
+                         "alpha(tau) = scale * tau)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoints", default=None, help="folder holding <env>/ (default: the shipped checkpoints/)")
     ap.add_argument("--log", default=None,
@@ -122,7 +124,7 @@ def run_cli(args) -> int:
     print(f"[jvf] loading checkpoints from {ckpt} (planner {args.planner}, K={K}, h={args.h}, "
           f"device {jax.devices()[0]})", flush=True)
     try:
-        kw = {"guidance": args.guidance} if args.planner == "guided" else {}
+        kw = {"guidance": args.guidance} if args.planner == "guided" and args.guidance is not None else {}
         agent = mpc.load_agent(ckpt, args.planner, K=K, **kw)
     except checkpoint.CheckpointError as e:
         raise PlanError(f"checkpoint problem in {ckpt}: {e}") from None

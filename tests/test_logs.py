@@ -479,8 +479,10 @@ def test_plan_log_summary_reads_what_was_logged(tmp_path):
         w.write_step(2, state=states[2], success=True)
     out = tmp_path / "s.json"
     assert plan_log_summary.main([f"a={folder}", "--out", str(out)]) == 0
-    ep = _json.loads(out.read_text())["runs"]["a"]["episodes"][0]
-    assert ep["success"] is True and ep["steps"] == 3
+    run = _json.loads(out.read_text())["runs"]["a"]
+    assert run["successes"] == 1 and run["wilson95"][1] == 1.0
+    ep = run["episodes"][0]
+    assert ep["success"] is True and ep["steps"] == 2  # executed actions
     assert ep["final_chosen_score"] == 2.0  # the last plan chose index 2
     assert ep["candidate_spread_median"] == pytest.approx(3.0 - 1.5)  # best minus median of [1, 3, 2, 0]
     assert ep["min_gripper"] == pytest.approx(0.2) and ep["ee_y_abs_max"] == pytest.approx(0.02)
