@@ -1,7 +1,7 @@
 """Summarise folders of closed-loop MCAP logs side by side (what the planner predicted against what happened).
 
-    python -m experiments.plan_log_summary select=/tmp/cl/logs/select guided=/tmp/cl/logs/guided \
-        --out experiments/results/guided_diagnosis_drawer_cpu.json
+    python -m experiments.plan_log_summary select=runs/select guided=runs/guided \
+        --out experiments/results/guided_variants_drawer_cpu.json
 
 Each argument is LABEL=FOLDER, a folder of ``plan-*.mcap`` episode logs (``experiments.closed_loop --log-dir`` or
 ``python -m jvf.plan --log``). Per run: successes / episodes with the 95% Wilson interval. Per episode, from the logs

@@ -39,8 +39,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--K", type=int, default=None, help="candidates per plan (default 64 on GPU, 16 on CPU)")
     ap.add_argument("--h", type=int, default=2, help="actions of each chunk executed before re-planning")
     ap.add_argument("--guidance", type=float, default=None,
-                    help="guided planner's alpha scale in raw action units (default jvf.mpc.GUIDE_ALPHA, 0.0005; "
-                         "alpha(tau) = scale * tau)")
+                    help="guided planner's alpha scale in raw action units (default jvf.mpc.GUIDE_ALPHA, with "
+                         "jvf.mpc.GUIDE_SCHEDULE's ramp over the flow)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoints", default=None, help="folder holding <env>/ (default: the shipped checkpoints/)")
     ap.add_argument("--log", default=None,

@@ -81,6 +81,18 @@ def objective_fn(models: Models, objective: str, goal) -> Callable[[Array], Arra
     raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
 
 
+def score_fn(models: Models, objective: str, goal, disagreement_penalty: float = 0.0) -> Callable[[Array], Array]:
+    """-> f(z_hat [H, N, D]) -> [] float32 to MAXIMISE: objective(z_hat) - disagreement_penalty * disagreement at the
+    imagined end state. The one score that select ranks by and guided both guides with and ranks by."""
+    f = objective_fn(models, objective, goal)
+    if disagreement_penalty <= 0:
+        return lambda z_hat: f(z_hat).astype(jnp.float32)
+    if models.disagreement is None:
+        raise ValueError("disagreement_penalty > 0 needs models.disagreement")
+    return lambda z_hat: (f(z_hat).astype(jnp.float32) - disagreement_penalty
+                          * models.disagreement(models.params, z_hat[-1], goal).astype(jnp.float32))
+
+
 def rollout_all(models: Models, z: Array, s: Array, u: Array) -> Array:
     """u [K, H, 7] -> z_hat [K, H, N, D] with ONE vmap of the single-candidate rollout."""
     return jax.vmap(lambda u_: models.rollout(models.params, z, s, u_))(u)

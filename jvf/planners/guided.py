@@ -4,8 +4,10 @@ non-finite gradients by zero, as jvf.flow.sample_guided does), then NaN-safe sel
 ``select``. The guidance objective is the selection score itself: with disagreement_penalty > 0 it is
 objective - penalty * ensemble disagreement at the imagined end state, so guidance cannot buy score by moving into
 states where the value members disagree. guide_dims limits the gradient to some action dimensions ("xyz": the
-translation deltas; "xyz_gripper": those and the gripper command); the others follow the prior's flow unchanged. planner_state passes through. info adds "guide_grad" [S, H, 7] (the chosen sample's gradients, if the
-proposer reports "grad"), "guide_u_tau" [S, H, 7] (the points they were taken at) and "num_nonfinite" (summed over K, if reported).
+translation deltas; "xyz_gripper": those and the gripper command); the others follow the prior's flow unchanged.
+planner_state passes through. info adds "guide_grad" [S, H, 7] (the chosen sample's gradients, if the proposer
+reports "grad"), "guide_u_tau" [S, H, 7] (the points they were taken at) and "num_nonfinite" (summed over K, if
+reported).
 """
 from __future__ import annotations
 
@@ -67,20 +69,14 @@ def make_guide_fn(models: common.Models, objective: str, obs: dict, goal, *, dis
                   guide_dims: str = "all"):
     """-> guide_fn(u [H, 7], tau []) -> [] = objective(rollout(z, s, u)) - disagreement_penalty * disagreement(z_hat_H)
     (tau unused). Dimensions outside guide_dims enter through stop_gradient: same value, zero gradient."""
-    f = common.objective_fn(models, objective, goal)
-    if disagreement_penalty > 0 and models.disagreement is None:
-        raise ValueError("disagreement_penalty > 0 needs models.disagreement")
+    f = common.score_fn(models, objective, goal, disagreement_penalty)
     dims = GUIDE_DIMS[guide_dims]
     mask = jnp.zeros((common.ACTION_DIM,), jnp.float32).at[jnp.asarray(dims)].set(1.0)  # [7]
 
     def guide_fn(u, tau):
         if len(dims) < common.ACTION_DIM:
             u = mask * u + (1.0 - mask) * jax.lax.stop_gradient(u)  # [H, 7]
-        z_hat = models.rollout(models.params, obs["z"], obs["s"], u)  # [H, N, D]
-        q = f(z_hat).astype(jnp.float32)
-        if disagreement_penalty > 0:
-            q = q - disagreement_penalty * models.disagreement(models.params, z_hat[-1], goal).astype(jnp.float32)
-        return q
+        return f(models.rollout(models.params, obs["z"], obs["s"], u))  # z_hat [H, N, D] -> []
 
     return guide_fn
 

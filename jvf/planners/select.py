@@ -42,14 +42,9 @@ def init_state(cfg: SelectConfig) -> dict:
 
 def score_candidates(models: common.Models, objective: str, penalty: float, obs: dict, goal, u: Array):
     """u [K, H, 7] -> (scores [K], z_hat [K, H, N, D]) with ONE vmapped rollout."""
-    f = common.objective_fn(models, objective, goal)
+    f = common.score_fn(models, objective, goal, penalty)
     z_hat = common.rollout_all(models, obs["z"], obs["s"], u)  # [K, H, N, D]
-    scores = jax.vmap(f)(z_hat).astype(jnp.float32)  # [K]
-    if penalty > 0:
-        if models.disagreement is None:
-            raise ValueError("disagreement_penalty > 0 needs models.disagreement")
-        d = jax.vmap(lambda zh: models.disagreement(models.params, zh[-1], goal))(z_hat)  # [K]
-        scores = scores - penalty * d
+    scores = jax.vmap(f)(z_hat)  # [K]
     return scores, z_hat
 
 
