@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The one-GPU job that produces the shipped checkpoints and the GPU result files, in one device call:
 #   data (MJX, batched) -> encoder -> world model -> prior -> value -> offline metrics -> closed loop -> env figures.
-# Usage (on the GPU machine, repo root; $OUT collects what comes back):  bash experiments/gpu_run.sh ENV EPISODES
+# Usage (on the GPU machine, repo root; $OUT collects what comes back):  [CONFIG=small] bash experiments/gpu_run.sh ENV EPISODES
 # Wheels for mujoco/mjx/brax/mcap travel in .whl (../shared/tools/device-wheels.sh), the MiniLM text table in
 # .jvf_text (python -m jvf.language table .jvf_text/minilm_table.npz). Each step has its own time limit so one slow
 # step cannot take the others down; what a step finished is kept.
@@ -18,7 +18,7 @@ step data "${DATA_S:-140}" python3 -m jvf.data generate --env "$ENV" --episodes 
 # configured steps. The stage pauses cleanly 20 s before the step's limit; on the same warm machine, the next call
 # continues it (jvf.pipeline --pause-after, exit code 3 = paused).
 TRAIN_S=${TRAIN_S:-300}; BUDGET=${BUDGET-encoder=25,world_model=60,prior=30,value=35}
-step train "$TRAIN_S" python3 -m jvf.pipeline --env "$ENV" --data "$D" --out "$C" --config default \
+step train "$TRAIN_S" python3 -m jvf.pipeline --env "$ENV" --data "$D" --out "$C" --config "${CONFIG:-default}" \
   --text-table "$T" --no-progress ${BUDGET:+--budget "$BUDGET"} --pause-after $((TRAIN_S - 20)) ${TRAIN_ARGS:-}
 pack() { tar -cf "$OUT/ckpt_a.tar" "$C/manifest.json" "$C/encoder" "$C/world_model" "$D/manifest.json" 2>/dev/null
   tar -cf - "$C/prior" "$C/value" 2>/dev/null | split -b 15m - "$OUT/ckpt_b.tar.part-"; }  # files come back <= 16 MiB
