@@ -4,7 +4,8 @@
 
 World model (RQ3):   latent L1 of the rollout at horizons 1, 5, 10 against the copy-last-latent baseline.
 Encoder:             linear-probe R^2 (ridge on the flattened frozen tokens) of end-effector position, gripper,
-                     block positions and drawer opening, against a random-init encoder of the same architecture.
+                     the position of the block of each colour, and drawer opening, against a random-init encoder
+                     of the same architecture.
 Value:               success AUC over every (state, scene instruction) pair, on real latents and on latents imagined
                      by the world model; own-instruction-ranks-first rate in success states; Spearman rho of
                      V(z_t, c) with t along successful episodes. On request (``value_train``) the same on
@@ -185,19 +186,42 @@ def world_model_metrics(wm_params, wcfg, enc_params, ecfg, held: dict, *, horizo
     return out
 
 
+def blocks_by_color(objects: np.ndarray, block_colors: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """The position of the block of each palette colour: a target an image can identify. (A block's INDEX is not
+    visible: index -> colour and index -> place are drawn afresh per episode, so "block 0's xyz" is not a function
+    of the frame.)  objects [M, 10] (block xyz x3, drawer), block_colors [M, 3] colour index of each block ->
+    {colour: (present [M] bool, xyz [M, 3], zero where absent)} for every colour that appears."""
+    out = {}
+    for c in np.unique(block_colors):
+        hit = block_colors == c  # [M, 3]; a scene holds each colour at most once
+        present = hit.any(1)
+        j = hit.argmax(1)
+        xyz = np.take_along_axis(objects[:, :9].reshape(-1, 3, 3), j[:, None, None], 1)[:, 0]
+        out[int(c)] = (present, np.where(present[:, None], xyz, 0.0))
+    return out
+
+
 def probe_metrics(enc_params, ecfg, train: dict, held: dict, *, n_train: int = 8192, n_test: int = 2048,
                   seed: int = 0) -> dict:
+    """Ridge probes on the flattened frozen tokens, trained encoder against a random-init one. Targets: ee xyz,
+    gripper, drawer opening; ``blocks_xyz_by_color``: the xyz of the block of each palette colour, fitted and
+    scored on the frames whose scene holds that colour (mean R^2 over colours with at least 2 training episodes;
+    per colour under ``..._per_color``); ``blocks_xyz_by_index``: block i's xyz, kept for comparison with older
+    results although the frame cannot identify it (see :func:`blocks_by_color`)."""
     def frames_targets(d, n, key):
         ep, t = pipeline.sample_starts(key, d["valid"] + 1, 1, n)
         fr = np.asarray(d["images"][ep, t])
         s = np.asarray(d["states"][ep, t])
         o = np.asarray(d["objects"][ep, t])
-        return fr, {"ee_xyz": s[:, :3], "gripper": s[:, 6:7], "blocks_xyz": o[:, :9], "drawer": o[:, 9:10]}, \
-            np.asarray(ep)
+        by_color = blocks_by_color(o, np.asarray(d["block_colors"])[np.asarray(ep)])
+        return fr, {"ee_xyz": s[:, :3], "gripper": s[:, 6:7], "blocks_xyz_by_index": o[:, :9],
+                    "drawer": o[:, 9:10]}, np.asarray(ep), by_color
 
     k1, k2, k3 = jax.random.split(jax.random.key(seed), 3)
-    fr_tr, y_tr, ep_tr = frames_targets(train, n_train, k1)
-    fr_te, y_te, _ = frames_targets(held, n_test, k2)
+    fr_tr, y_tr, ep_tr, col_tr = frames_targets(train, n_train, k1)
+    fr_te, y_te, _, col_te = frames_targets(held, n_test, k2)
+    colors = [c for c in col_tr if c in col_te and col_te[c][0].sum() >= 8
+              and len(np.unique(ep_tr[col_tr[c][0]])) >= 2]
     rand_params = enc.init(k3, ecfg)
     out = {}
     for name, p in (("trained", enc_params), ("random", rand_params)):
@@ -207,8 +231,25 @@ def probe_metrics(enc_params, ecfg, train: dict, held: dict, *, n_train: int = 8
         fits = ridge_r2_cv(x_tr, {k: y_tr[k] for k in live}, ep_tr, x_te, {k: y_te[k] for k in live})
         out[name] = {k: (float(np.mean(fits[k][0][y_te[k].std(0) > 1e-6])) if k in fits else None) for k in y_tr}
         out[f"{name}_lambda"] = {k: fits[k][1] for k in live}
+        per = {}
+        for c in colors:
+            (m_tr, y_c_tr), (m_te, y_c_te) = col_tr[c], col_te[c]
+            r2, lam = ridge_r2_cv(x_tr[m_tr], {"xyz": y_c_tr[m_tr]}, ep_tr[m_tr], x_te[m_te],
+                                  {"xyz": y_c_te[m_te]})["xyz"]
+            keep = y_c_te[m_te].std(0) > 1e-6
+            per[_color_name(c)] = {"r2": float(r2[keep].mean()) if keep.any() else None, "lambda": lam,
+                                       "test_frames": int(m_te.sum())}
+        scores = [v["r2"] for v in per.values() if v["r2"] is not None]
+        out[name]["blocks_xyz_by_color"] = float(np.mean(scores)) if scores else None
+        out[f"{name}_blocks_xyz_per_color"] = per
     out["n_train"], out["n_test"] = n_train, n_test
     return out
+
+
+def _color_name(c: int) -> str:
+    from envs.splits import COLOR_NAMES  # lazily: importing envs loads MuJoCo
+
+    return COLOR_NAMES[c] if 0 <= c < len(COLOR_NAMES) else str(c)
 
 
 def value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held: dict, *, H: int, seed: int = 0,

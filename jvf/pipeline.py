@@ -203,15 +203,16 @@ def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]],
 
     -> {"images" [E, T+1, h, w, 3] u8, "states" [E, T+1, 7], "actions" [E, T, 7], "success" [E, T+1, 16] bool,
         "objects" [E, T+1, 10], "valid" [E] i32, "first_success" [E] i32, "instruction" [E] i32,
-        "text" [E, 16, 384] f32 (MiniLM embedding of every scene instruction as phrased in that episode)}.
+        "block_colors" [E, 3] i32, "text" [E, 16, 384] f32 (MiniLM embedding of every scene instruction as phrased in that episode)}.
     """
     rows = {k: [] for k in ("images", "states", "actions", "success", "objects")}
     texts: list[list[str]] = []
-    instruction = []
+    instruction, block_colors = [], []
     for g in episodes:
         ep = ds.episode(int(g))
         for k in rows:
             rows[k].append(np.asarray(ep[k]))
+        block_colors.append(np.asarray(ep["block_colors"]))
         texts.append(list(ep["scene_instructions"]))
         instruction.append(int(ep["instruction"]))
     flat = [t for row in texts for t in row]
@@ -223,6 +224,7 @@ def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]],
     out.update(valid=jnp.asarray(ds.valid_steps[episodes], jnp.int32),
                first_success=jnp.asarray(ds.first_success[episodes], jnp.int32),
                instruction=jnp.asarray(np.asarray(instruction), jnp.int32),
+               block_colors=jnp.asarray(np.stack(block_colors), jnp.int32),
                text=jnp.asarray(text))
     return out
 

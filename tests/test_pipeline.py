@@ -138,6 +138,41 @@ def test_probe_lambda_is_cross_validated_over_episodes():
     assert dual == pytest.approx(primal, abs=1e-8)
 
 
+def test_blocks_by_color_keys_positions_by_what_the_frame_shows():
+    """The colour-keyed probe target: the xyz of the block of colour c, wherever that block sits in the index order,
+    and 'absent' for scenes without c. Features that encode block positions by colour give R^2 ~ 1 on it, while the
+    by-index target (the colour -> index map is shuffled per episode) is not recoverable from the same features."""
+    objects = np.array([[1, 1, 1, 2, 2, 2, 3, 3, 3, 0.5], [4, 4, 4, 5, 5, 5, 6, 6, 6, 0.0]], np.float64)
+    colors = np.array([[7, 0, 2], [2, 7, 5]])
+    got = evaluate.blocks_by_color(objects, colors)
+    assert sorted(got) == [0, 2, 5, 7]
+    np.testing.assert_array_equal(got[7][0], [True, True])
+    np.testing.assert_array_equal(got[7][1], [[1, 1, 1], [5, 5, 5]])
+    np.testing.assert_array_equal(got[2][1], [[3, 3, 3], [4, 4, 4]])
+    np.testing.assert_array_equal(got[0][0], [True, False])
+    np.testing.assert_array_equal(got[0][1], [[2, 2, 2], [0, 0, 0]])
+    # Synthetic frames: 3 of 4 colours per episode in shuffled index order; the features hold the xy of each colour.
+    rng = np.random.default_rng(0)
+    E, T, n_col = 60, 10, 4
+    ep = np.repeat(np.arange(E), T)
+    col = np.stack([rng.permutation(n_col)[:3] for _ in range(E)])[ep]  # [M, 3]
+    pos = rng.uniform(-1, 1, (len(ep), 3, 3))
+    feats = np.zeros((len(ep), n_col * 3))
+    for j in range(3):
+        feats[np.arange(len(ep))[:, None], 3 * col[:, j:j + 1] + np.arange(3)] = pos[:, j]
+    feats += 0.01 * rng.normal(size=feats.shape)
+    obj = np.concatenate([pos.reshape(-1, 9), np.zeros((len(ep), 1))], 1)
+    tr, te = ep < 45, ep >= 45
+    by_col = evaluate.blocks_by_color(obj, col)
+    for c in range(n_col):
+        m = by_col[c][0]
+        r2, _ = evaluate.ridge_r2_cv(feats[tr & m], {"xyz": by_col[c][1][tr & m]}, ep[tr & m], feats[te & m],
+                                     {"xyz": by_col[c][1][te & m]})["xyz"]
+        assert r2.min() > 0.99
+    r2_idx, _ = evaluate.ridge_r2_cv(feats[tr], {"xyz": obj[tr, :9]}, ep[tr], feats[te], {"xyz": obj[te, :9]})["xyz"]
+    assert r2_idx.mean() < 0.5
+
+
 def test_text_table_round_trip(tmp_path):
     texts = ["open the drawer", "pick up the red block"]
     enc = language.default_encoder()
