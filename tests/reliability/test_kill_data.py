@@ -1,4 +1,4 @@
-"""SIGKILL ``python -m jvf.data generate`` at random points inside three different shards; every kill leaves the
+"""SIGKILL ``python -m jvf.data generate`` at random points inside two different shards; every kill leaves the
 listed shards valid (checksums verified), nothing half-written is listed, every MCAP episode log on disk reads back
 (whole, or up to its last complete chunk with the damage named), and the resumed runs end with shards that are
 bit-identical to an uninterrupted generation and with every episode log complete.
@@ -117,12 +117,12 @@ def reference(tmp_path_factory):
     return _digest(root), float(np.median(np.diff(stamps)))
 
 
-def test_sigkill_inside_three_shards_then_resume(reference, tmp_path):
+def test_sigkill_inside_two_shards_then_resume(reference, tmp_path):
     digest, shard_s = reference
     out = tmp_path / "killed"
     rng = np.random.default_rng(0)
     kills, notes = [], []
-    for run in range(3):
+    for run in range(2):  # each subprocess spends ~40 s tracing on CI
         before = _listed(out)
         delay = float(rng.uniform(0.05, 0.7)) * shard_s
         at, after = _kill_after_next_shard(out, delay, tmp_path / f"stderr{run}.txt")

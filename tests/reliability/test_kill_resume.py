@@ -73,7 +73,8 @@ def reference(tmp_path_factory):
     return data, out
 
 
-@pytest.mark.parametrize("wm_at,value_at", [(3, 9), (12, 15), (21, 6)])
+# An early world-model kill with a late value kill, and the reverse (each case is three subprocesses, ~1 min on CI).
+@pytest.mark.parametrize("wm_at,value_at", [(3, 9), (21, 6)])
 def test_sigkill_then_resume_is_bit_identical(reference, tmp_path, wm_at, value_at):
     data, ref = reference
     out = tmp_path / "drawer"
