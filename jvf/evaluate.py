@@ -362,12 +362,17 @@ TRAIN_FIT_EPISODES = 20  # "value_train": how many training episodes (the first 
 
 
 def evaluate(ckpt: str, data_dir: str, *, text_table: str | None = None, what=("wm", "probe", "value", "prior"),
-             seed: int = 0) -> dict:
+             seed: int = 0, heldout_fraction: float | None = None) -> dict:
+    """``heldout_fraction`` None: the checkpoint's own split of its training data (the last episodes are held out).
+    On a dataset the checkpoint never saw (another seed), any fraction is fair, e.g. 0.5 for a larger test set."""
     from jvf import data as data_mod
 
     ds = data_mod.Dataset(data_dir)
     man = pipeline._read_manifest(pipeline.Path(ckpt))
-    frac = float(man.get("configs", {}).get("fields", {}).get("heldout_fraction", 0.1))
+    frac = heldout_fraction if heldout_fraction is not None else \
+        float(man.get("configs", {}).get("fields", {}).get("heldout_fraction", 0.1))
+    if not 0.0 < frac < 1.0:
+        raise ValueError(f"heldout_fraction must be in (0, 1), got {frac}")
     train_eps, held_eps = pipeline.split_episodes(len(ds), frac)
     if len(held_eps) == 0:
         raise pipeline.PipelineError("the dataset has no held-out episodes")
@@ -376,7 +381,8 @@ def evaluate(ckpt: str, data_dir: str, *, text_table: str | None = None, what=("
     embed = embedder(text_table)
     held = pipeline.load_device_data(ds, held_eps, embed)
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
-    out: dict = {"ckpt": ckpt, "data": data_dir, "heldout_episodes": int(len(held_eps))}
+    out: dict = {"ckpt": ckpt, "data": data_dir, "heldout_episodes": int(len(held_eps)), "heldout_fraction": frac,
+                 "same_data_as_training": man.get("data_digest") == pipeline.dataset_digest(ds)}
     wm_params = wcfg = None
     if pipeline.stage_done(pipeline.Path(ckpt), "world_model"):
         wm_params, wcfg = pipeline.load_stage(ckpt, "world_model")
@@ -419,11 +425,15 @@ def main(argv=None) -> int:
     ap.add_argument("--what", default="wm,probe,value,prior",
                     help="any of wm, probe, value, prior, and value_train (the value metrics on the first "
                          f"{TRAIN_FIT_EPISODES} training episodes, real latents: the train/held-out gap)")
+    ap.add_argument("--heldout-fraction", type=float, default=None,
+                    help="share of the dataset's last episodes to evaluate on (default: the checkpoint's training "
+                         "split); use another seed's dataset to raise it fairly")
     ap.add_argument("--update-manifest", action="store_true",
                     help="also record the metrics under 'evaluation' in the checkpoint's manifest.json")
     args = ap.parse_args(argv)
     try:
-        res = evaluate(args.ckpt, args.data, text_table=args.text_table, what=tuple(args.what.split(",")))
+        res = evaluate(args.ckpt, args.data, text_table=args.text_table, what=tuple(args.what.split(",")),
+                       heldout_fraction=args.heldout_fraction)
     except (pipeline.PipelineError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

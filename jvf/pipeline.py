@@ -229,6 +229,11 @@ def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]],
     return out
 
 
+def dataset_digest(ds) -> str:
+    """SHA-256 of a dataset's shard list (names, counts, per-file checksums): which data a checkpoint was trained on."""
+    return hashlib.sha256(json.dumps(ds.manifest["shards"], sort_keys=True).encode()).hexdigest()
+
+
 def split_episodes(num_episodes: int, heldout_fraction: float) -> tuple[np.ndarray, np.ndarray]:
     """-> (train, heldout) episode indices: held-out = the last ceil(fraction * E) episodes (at least 1 if E > 1)."""
     n_held = int(np.ceil(heldout_fraction * num_episodes)) if num_episodes > 1 else 0
@@ -791,7 +796,7 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
     data = load_device_data(ds, train_eps, embed)
 
     manifest = _read_manifest(out)
-    data_digest = hashlib.sha256(json.dumps(ds.manifest["shards"], sort_keys=True).encode()).hexdigest()
+    data_digest = dataset_digest(ds)
     if manifest.get("data_digest") not in (None, data_digest):
         raise PipelineError(f"{str(out)!r} was trained on a different dataset; choose another --out or delete it")
     differ = config_mismatch(manifest.get("configs"), cfg)

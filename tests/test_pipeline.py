@@ -87,8 +87,15 @@ def test_corrupt_stage_checkpoint_is_named(tiny_run, tmp_path):
 
 def test_offline_metrics_run_on_heldout(tiny_run):
     ds, out, cfg, _ = tiny_run
-    res = evaluate.evaluate(str(out), str(ds), what=("wm", "value", "prior", "value_train"))
-    assert res["heldout_episodes"] == 1
+    res = evaluate.evaluate(str(out), str(ds), what=("wm", "probe", "value", "prior", "value_train"))
+    assert res["heldout_episodes"] == 1 and res["heldout_fraction"] == cfg.heldout_fraction
+    assert res["same_data_as_training"] is True
+    for enc_name in ("trained", "random"):
+        probe = res["probe"][enc_name]
+        assert set(probe) == {"ee_xyz", "gripper", "blocks_xyz_by_index", "drawer", "blocks_xyz_by_color"}
+        assert all(v is None or np.isfinite(v) for v in probe.values())
+    with pytest.raises(ValueError, match="heldout_fraction"):
+        evaluate.evaluate(str(out), str(ds), what=("probe",), heldout_fraction=1.0)
     fit = res["value_train_episodes"]  # training episodes, real latents only
     assert fit["episodes"] >= 1 and fit["states"] > 0 and "auc_imagined" not in fit
     h1 = res["world_model"]["h1"]
