@@ -238,7 +238,7 @@ def probe_metrics(enc_params, ecfg, train: dict, held: dict, *, n_train: int = 8
                                   {"xyz": y_c_te[m_te]})["xyz"]
             keep = y_c_te[m_te].std(0) > 1e-6
             per[_color_name(c)] = {"r2": float(r2[keep].mean()) if keep.any() else None, "lambda": lam,
-                                       "test_frames": int(m_te.sum())}
+                                   "test_frames": int(m_te.sum())}
         scores = [v["r2"] for v in per.values() if v["r2"] is not None]
         out[name]["blocks_xyz_by_color"] = float(np.mean(scores)) if scores else None
         out[f"{name}_blocks_xyz_per_color"] = per

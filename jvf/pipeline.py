@@ -203,7 +203,8 @@ def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]],
 
     -> {"images" [E, T+1, h, w, 3] u8, "states" [E, T+1, 7], "actions" [E, T, 7], "success" [E, T+1, 16] bool,
         "objects" [E, T+1, 10], "valid" [E] i32, "first_success" [E] i32, "instruction" [E] i32,
-        "block_colors" [E, 3] i32, "text" [E, 16, 384] f32 (MiniLM embedding of every scene instruction as phrased in that episode)}.
+        "block_colors" [E, 3] i32,
+        "text" [E, 16, 384] f32 (MiniLM embedding of every scene instruction as phrased in that episode)}.
     """
     rows = {k: [] for k in ("images", "states", "actions", "success", "objects")}
     texts: list[list[str]] = []
