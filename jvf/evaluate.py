@@ -208,6 +208,8 @@ def probe_metrics(enc_params, ecfg, train: dict, held: dict, *, n_train: int = 8
     scored on the frames whose scene holds that colour (mean R^2 over colours with at least 2 training episodes;
     per colour under ``..._per_color``); ``blocks_xyz_by_index``: block i's xyz, kept for comparison with older
     results although the frame cannot identify it (see :func:`blocks_by_color`)."""
+    from envs.splits import COLOR_NAMES  # lazily: importing envs loads MuJoCo
+
     def frames_targets(d, n, key):
         ep, t = pipeline.sample_starts(key, d["valid"] + 1, 1, n)
         fr = np.asarray(d["images"][ep, t])
@@ -237,19 +239,13 @@ def probe_metrics(enc_params, ecfg, train: dict, held: dict, *, n_train: int = 8
             r2, lam = ridge_r2_cv(x_tr[m_tr], {"xyz": y_c_tr[m_tr]}, ep_tr[m_tr], x_te[m_te],
                                   {"xyz": y_c_te[m_te]})["xyz"]
             keep = y_c_te[m_te].std(0) > 1e-6
-            per[_color_name(c)] = {"r2": float(r2[keep].mean()) if keep.any() else None, "lambda": lam,
+            per[COLOR_NAMES[c]] = {"r2": float(r2[keep].mean()) if keep.any() else None, "lambda": lam,
                                    "test_frames": int(m_te.sum())}
         scores = [v["r2"] for v in per.values() if v["r2"] is not None]
         out[name]["blocks_xyz_by_color"] = float(np.mean(scores)) if scores else None
         out[f"{name}_blocks_xyz_per_color"] = per
     out["n_train"], out["n_test"] = n_train, n_test
     return out
-
-
-def _color_name(c: int) -> str:
-    from envs.splits import COLOR_NAMES  # lazily: importing envs loads MuJoCo
-
-    return COLOR_NAMES[c] if 0 <= c < len(COLOR_NAMES) else str(c)
 
 
 def value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held: dict, *, H: int, seed: int = 0,
@@ -367,12 +363,12 @@ def evaluate(ckpt: str, data_dir: str, *, text_table: str | None = None, what=("
     On a dataset the checkpoint never saw (another seed), any fraction is fair, e.g. 0.5 for a larger test set."""
     from jvf import data as data_mod
 
+    if heldout_fraction is not None and not 0.0 < heldout_fraction < 1.0:
+        raise ValueError(f"heldout_fraction must be in (0, 1), got {heldout_fraction}")
     ds = data_mod.Dataset(data_dir)
     man = pipeline._read_manifest(pipeline.Path(ckpt))
     frac = heldout_fraction if heldout_fraction is not None else \
         float(man.get("configs", {}).get("fields", {}).get("heldout_fraction", 0.1))
-    if not 0.0 < frac < 1.0:
-        raise ValueError(f"heldout_fraction must be in (0, 1), got {frac}")
     train_eps, held_eps = pipeline.split_episodes(len(ds), frac)
     if len(held_eps) == 0:
         raise pipeline.PipelineError("the dataset has no held-out episodes")

@@ -158,7 +158,7 @@ def test_blocks_by_color_keys_positions_by_what_the_frame_shows():
     np.testing.assert_array_equal(got[2][1], [[3, 3, 3], [4, 4, 4]])
     np.testing.assert_array_equal(got[0][0], [True, False])
     np.testing.assert_array_equal(got[0][1], [[2, 2, 2], [0, 0, 0]])
-    # Synthetic frames: 3 of 4 colours per episode in shuffled index order; the features hold the xy of each colour.
+    # Synthetic frames: 3 of 4 colours per episode in shuffled index order; the features hold each colour's xyz.
     rng = np.random.default_rng(0)
     E, T, n_col = 60, 10, 4
     ep = np.repeat(np.arange(E), T)
