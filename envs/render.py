@@ -196,8 +196,8 @@ class Renderer:
         rgb = rgb.at[self.bowl_slots].set(table[sc["bowl_color"]])
         return rgb.at[self.floor_slot].set(sc["floor_rgb"])
 
-    def render(self, state) -> jax.Array:
-        """-> uint8 [H, W, 3]."""
+    def _image(self, state):
+        """-> (uint8 [H, W, 3] image, slot [P] of the geom each pixel ray hits, hit [P] bool)."""
         d = state.pipeline_state
         sc = state.info["scene"]
         t, slot, n, p = self._trace(d)
@@ -209,10 +209,44 @@ class Renderer:
         shade = AMBIENT + sc["light_intensity"] * lam
         img = jnp.clip(rgb * shade[:, None], 0.0, 1.0)
         img = jnp.where((t < INF)[:, None], img, jnp.array([0.55, 0.65, 0.8]))
-        return (img * 255 + 0.5).astype(jnp.uint8).reshape(self.cfg.height, self.cfg.width, 3)
+        img = (img * 255 + 0.5).astype(jnp.uint8).reshape(self.cfg.height, self.cfg.width, 3)
+        return img, slot, t < INF
+
+    def render(self, state) -> jax.Array:
+        """-> uint8 [H, W, 3]."""
+        return self._image(state)[0]
+
+    def render_with_blocks(self, state) -> tuple[jax.Array, jax.Array]:
+        """-> (uint8 [H, W, 3] image, uint8 [H, W] block mask: k + 1 where pixel shows block k, 0 elsewhere), from
+        one trace. The mask lets ``recolor_blocks`` repaint the blocks afterwards (colour augmentation)."""
+        img, slot, hit = self._image(state)
+        k = jnp.argmax(slot[:, None] == jnp.asarray(self.block_slots)[None], axis=1)  # [P]
+        is_block = hit & (slot[:, None] == jnp.asarray(self.block_slots)[None]).any(1)
+        mask = jnp.where(is_block, k + 1, 0).astype(jnp.uint8)
+        return img, mask.reshape(self.cfg.height, self.cfg.width)
 
     def segment(self, state) -> jax.Array:
         """-> int32 [H, W]: MuJoCo geom id hit by each pixel ray, -1 where none."""
         t, slot, _, _ = self._trace(state.pipeline_state)
         ids = jnp.where(t < INF, jnp.asarray(self.geom_ids)[slot], -1)
         return ids.reshape(self.cfg.height, self.cfg.width)
+
+
+def recolor_blocks(image: jax.Array, block_mask: jax.Array, old_rgb: jax.Array, new_rgb: jax.Array) -> jax.Array:
+    """Repaint the blocks of a rendered frame: image uint8 [H, W, 3], block_mask uint8 [H, W] (``render_with_blocks``),
+    old_rgb / new_rgb f32 [NUM_BLOCKS, 3] (block k's albedo in the frame / wanted) -> uint8 [H, W, 3].
+
+    The renderer shades a block pixel as clip(albedo * shade) with one scalar shade per pixel. The shade is recovered
+    by least squares over the unsaturated channels (all channels if every one is saturated), then the new albedo is
+    shaded the same way. Pixels off the blocks, and those of a block whose colour stays, are returned unchanged. Exact up to 8-bit rounding where a channel
+    is unsaturated; ``tests/test_render.py`` compares with a fresh render in the new colours.
+    """
+    px = image.astype(jnp.float32) / 255.0  # [H, W, 3]
+    k = jnp.clip(block_mask.astype(jnp.int32) - 1, 0, old_rgb.shape[0] - 1)  # [H, W]
+    a_old, a_new = old_rgb[k], new_rgb[k]  # [H, W, 3]
+    w = (image < 255).astype(jnp.float32)
+    w = jnp.where(w.sum(-1, keepdims=True) > 0, w, 1.0)
+    shade = (w * px * a_old).sum(-1) / jnp.maximum((w * a_old * a_old).sum(-1), 1e-6)  # [H, W]
+    out = (jnp.clip(a_new * shade[..., None], 0.0, 1.0) * 255 + 0.5).astype(jnp.uint8)
+    repaint = (block_mask > 0) & (a_new != a_old).any(-1)  # a block keeping its colour keeps its pixels exactly
+    return jnp.where(repaint[..., None], out, image)

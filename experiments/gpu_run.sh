@@ -29,6 +29,9 @@ step closed_loop "${CL_S:-110}" python3 -m experiments.closed_loop --ckpt "$C" -
 step evaluate "${EVAL_S:-45}" python3 -m jvf.evaluate --ckpt "$C" --data "$D" --text-table "$T" \
   --out "$OUT/offline_$ENV.json" --update-manifest
 pack
+# CA_S > 0: the colour-augmentation A/B of the value (experiments.color_augment) on the frozen stages just trained.
+[ "${CA_S:-0}" -gt 0 ] && step color_ab "$CA_S" python3 -m experiments.color_augment --ckpt "$C" --data "$D" \
+  --augment "${CA_SHARES:-0,0.5}" --text-table "$T" --work /tmp/color_ab --no-progress --out "$OUT/color_augment_$ENV.json"
 step bench "${BENCH_S:-45}" python3 -m experiments.bench_models --ckpt "$C" --iters 5 --out "$OUT/bench_models_gpu.json"
 tar -cf "$OUT/logs.tar" -C "$OUT" $(cd "$OUT" && ls -d *.log mcap 2>/dev/null) && rm -rf "$OUT"/*.log "$OUT/mcap"
 ls -la "$OUT"

@@ -16,6 +16,9 @@ Layout of a dataset directory (E = episodes in the shard, T = control steps, H =
 
     DIR/manifest.json
     DIR/shard_00000/images.npy         uint8   [E, T+1, H, W, 3]  frame of s_t (rendered by envs.render)
+                    block_seg.npy      uint8   [E, T+1, H, W]     k + 1 where the frame shows block k, else 0
+                                                                  (for colour augmentation; absent in datasets
+                                                                  written before it existed)
                     states.npy         float32 [E, T+1, 7]        s_t (ee xyz, ee euler, gripper opening)
                     actions.npy        float32 [E, T, 7]          a_t, applied in s_t, leads to s_{t+1}
                     success.npy        bool    [E, T+1, 16]       env.success_all(s_t): EVERY scene instruction,
@@ -115,6 +118,7 @@ OBJECT_DIM = 10
 # name -> (dtype, shape after the episode axis; "T1" = T + 1 steps, "T" = T steps, "H"/"W" = image size)
 FIELDS: dict[str, tuple[str, tuple]] = {
     "images": ("uint8", ("T1", "H", "W", 3)),
+    "block_seg": ("uint8", ("T1", "H", "W")),  # envs.render.Renderer.render_with_blocks' block mask
     "states": ("float32", ("T1", STATE_DIM)),
     "actions": ("float32", ("T", ACTION_DIM)),
     "success": ("bool", ("T1", NUM_INSTRUCTIONS)),
@@ -132,6 +136,10 @@ FIELDS: dict[str, tuple[str, tuple]] = {
     "first_success": ("int32", ()),
     "episode_index": ("int64", ()),
 }
+
+
+# Fields a dataset may lack because it was written before they existed; readers treat them as absent.
+OPTIONAL_FIELDS = ("block_seg",)
 
 
 class DataError(ValueError):
@@ -322,11 +330,14 @@ def _texts(cfg: GenerateConfig, shard: int, specs: np.ndarray, block_colors: np.
 
 
 def _check_shard_arrays(arrays: Mapping[str, np.ndarray], T: int, hw: int, where: str, *,
-                        finite: bool = True) -> int:
-    """Dtypes and shapes of every field (and, with ``finite``, no NaN/inf in float fields). -> episodes E."""
+                        finite: bool = True, allow_optional_missing: bool = False) -> int:
+    """Dtypes and shapes of every field (and, with ``finite``, no NaN/inf in float fields). -> episodes E.
+    ``allow_optional_missing``: a field of OPTIONAL_FIELDS may be absent (reading older datasets)."""
     E = None
     dims = {"T1": T + 1, "T": T, "H": hw, "W": hw}
     for name, (dtype, shape) in FIELDS.items():
+        if name not in arrays and allow_optional_missing and name in OPTIONAL_FIELDS:
+            continue
         if name not in arrays:
             raise DataError(f"{where}: field {name!r} is missing")
         arr = arrays[name]
@@ -406,8 +417,10 @@ def _program(env, steps: int, image_size: int, camera: str):
     renderer = Renderer(env, RenderConfig(image_size, image_size, camera))
 
     def record(s):
+        image, block_seg = renderer.render_with_blocks(s)  # [H, W, 3] u8, [H, W] u8
         return {
-            "images": renderer.render(s),  # [H, W, 3] uint8
+            "images": image,
+            "block_seg": block_seg,
             "states": s.obs,  # [7]
             "success": tasks.success_all(core.object_state(s.pipeline_state)),  # [16]
             "done": s.done > 0.5,
@@ -686,11 +699,14 @@ class Dataset:
                                     f"delete the shard directory and re-run the generate command to regenerate it")
             arrays = {}
             for field in FIELDS:
+                if field in OPTIONAL_FIELDS and f"{field}.npy" not in entry["sha256"]:
+                    continue  # written before the field existed
                 try:
                     arrays[field] = np.load(d / f"{field}.npy", mmap_mode="r", allow_pickle=False)
                 except (OSError, ValueError) as e:
                     raise DataError(f"{where}: file '{field}.npy' is unreadable: {e}") from None
-            E = _check_shard_arrays(arrays, self.steps, self.image_size, where, finite=False)
+            E = _check_shard_arrays(arrays, self.steps, self.image_size, where, finite=False,
+                                    allow_optional_missing=True)
             if E != entry["episodes"]:
                 raise DataError(f"{where}: holds {E} episodes, the manifest says {entry['episodes']}")
             with open(d / TEXTS) as f:
@@ -699,6 +715,12 @@ class Dataset:
                 raise DataError(f"{where}: {TEXTS} lists {len(texts.get('scene_instructions', []))} episodes, not {E}")
             self.shards.append(arrays)
             self.texts.append(texts)
+        # An optional field counts only where every shard holds it (a resumed old dataset may mix shards).
+        self.optional_fields = tuple(f for f in OPTIONAL_FIELDS if all(f in a for a in self.shards))
+        for arrays in self.shards:
+            for f in OPTIONAL_FIELDS:
+                if f not in self.optional_fields:
+                    arrays.pop(f, None)
         sizes = np.array([a["states"].shape[0] for a in self.shards])
         self.offsets = np.concatenate([[0], np.cumsum(sizes)])  # [S+1]
         self.num_episodes = int(self.offsets[-1])

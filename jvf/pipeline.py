@@ -62,7 +62,8 @@ VALUE_OBJECTIVES = ("bce_rank", "bce_contrast", "bce", "rank", "td")
 # PipelineConfig fields added after checkpoints were shipped, with the value that a manifest written before the field
 # existed implies: what the code did then (value_objective), or the default of a field that only an objective added
 # with it reads (td_cql_margin, contrast_weight). The manifest's config check reads a missing field as this value.
-FIELDS_ADDED_LATER = {"value_objective": "bce_rank", "td_cql_margin": 1.0, "contrast_weight": 1.0}
+FIELDS_ADDED_LATER = {"value_objective": "bce_rank", "td_cql_margin": 1.0, "contrast_weight": 1.0,
+                      "color_augment": 0.0}
 
 
 class Paused(Exception):
@@ -112,6 +113,10 @@ class PipelineConfig:
     # success event counts up to 1). Unhinged, the penalty has no minimum: on data/drawer_cpu it drove Q of random
     # chunks to about -500 in 1000 steps, and its gradient then took over the global-norm clip of every head.
     td_cql_margin: float = 1.0
+    # Value stage only: the share of episodes shown, at each step, with their three block colours permuted (frames
+    # repainted through the dataset's block masks, the scene's instruction texts permuted to match, labels kept).
+    # Same geometry, other colours, other succeeding instruction: what the value needs to ground colour words.
+    color_augment: float = 0.0
     heldout_fraction: float = 0.1
     seed: int = 0
 
@@ -119,6 +124,8 @@ class PipelineConfig:
         if self.value_objective not in VALUE_OBJECTIVES:
             raise PipelineError(f"unknown value objective {self.value_objective!r}; choose one of "
                                 f"{', '.join(VALUE_OBJECTIVES)}")
+        if not 0.0 <= self.color_augment <= 1.0:
+            raise PipelineError(f"color_augment must be in [0, 1], got {self.color_augment!r}")
 
     @property
     def encoder(self) -> enc.EncoderConfig:
@@ -198,15 +205,23 @@ def get_config(name: str, **overrides) -> PipelineConfig:
 # --------------------------------------------------------------------------------------------------------------------
 # The dataset on the device, and in-jit samplers
 # --------------------------------------------------------------------------------------------------------------------
-def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]], np.ndarray]) -> dict:
-    """Copy the chosen episodes of a ``jvf.data.Dataset`` to the default device.
+def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]], np.ndarray], *,
+                     block_seg: bool = False) -> dict:
+    """Copy the chosen episodes of a ``jvf.data.Dataset`` to the default device (with ``block_seg``, also the
+    frames' block masks "block_seg" [E, T+1, h, w] u8, which colour augmentation needs).
 
     -> {"images" [E, T+1, h, w, 3] u8, "states" [E, T+1, 7], "actions" [E, T, 7], "success" [E, T+1, 16] bool,
         "objects" [E, T+1, 10], "valid" [E] i32, "first_success" [E] i32, "instruction" [E] i32,
         "block_colors" [E, 3] i32,
         "text" [E, 16, 384] f32 (MiniLM embedding of every scene instruction as phrased in that episode)}.
     """
-    rows = {k: [] for k in ("images", "states", "actions", "success", "objects")}
+    fields = ("images", "states", "actions", "success", "objects")
+    if block_seg:
+        if "block_seg" not in getattr(ds, "optional_fields", ()):
+            raise PipelineError(f"dataset {str(ds.root)!r} has no block masks (block_seg), which colour augmentation "
+                                f"needs: it was written before they existed; regenerate it or set color_augment 0")
+        fields += ("block_seg",)
+    rows = {k: [] for k in fields}
     texts: list[list[str]] = []
     instruction, block_colors = [], []
     for g in episodes:
@@ -268,6 +283,70 @@ def encode_frames(enc_params, ecfg: enc.EncoderConfig, frames: Array) -> Array:
 
 
 # --------------------------------------------------------------------------------------------------------------------
+# Colour augmentation (value stage)
+# --------------------------------------------------------------------------------------------------------------------
+def _block_permutations() -> tuple[np.ndarray, np.ndarray]:
+    """-> (perms [P, 3]: every permutation sigma of the blocks, row 0 the identity; text_rows [P, 16]).
+
+    Repainting block i in the colour block sigma(i) had (new_col[i] = old_col[sigma(i)]) leaves every success label
+    as it is (labels belong to blocks, ALL_SPECS rows name blocks by index) but changes what each row's text says.
+    Row (pick, i) must now say new_col[i], which the old row (pick, sigma(i)) said; likewise (place, i, bowl) <-
+    (place, sigma(i), bowl) and (stack, i, j) <- (stack, sigma(i), sigma(j)). text_rows[p, r] is that old row."""
+    import itertools
+
+    from envs.tasks import ALL_SPECS, TASK_IDS
+
+    perms = np.asarray(list(itertools.permutations(range(ALL_SPECS[:, 1].max() + 1))), np.int32)  # [6, 3]
+    index = {tuple(int(x) for x in row): r for r, row in enumerate(ALL_SPECS)}
+    rows = []
+    for sig in perms:
+        row = []
+        for task, a, b in ALL_SPECS:
+            b2 = sig[b] if task == TASK_IDS["stack"] else b
+            row.append(index[(int(task), int(sig[a]) if task != TASK_IDS["drawer"] else int(a), int(b2))])
+        rows.append(row)
+    return perms, np.asarray(rows, np.int32)
+
+
+BLOCK_PERMS, PERM_TEXT_ROWS = _block_permutations()
+
+
+def color_augmented(data: dict, key: Array, prob: float) -> dict:
+    """This step's view of the device data: each episode, with probability ``prob``, gets a random non-identity
+    permutation of its block colours. -> data with "color_perm" [E] i32 (row of BLOCK_PERMS, 0 = as recorded) and
+    "text" [E, 16, 384] permuted to match; ``frames_at`` repaints the frames."""
+    if "block_seg" not in data:
+        raise PipelineError("colour augmentation needs the frames' block masks: load_device_data(..., block_seg=True)")
+    E = data["text"].shape[0]
+    k_on, k_which = jax.random.split(key)
+    on = jax.random.uniform(k_on, (E,)) < prob
+    which = jax.random.randint(k_which, (E,), 1, BLOCK_PERMS.shape[0])
+    perm = jnp.where(on, which, 0).astype(jnp.int32)  # [E]
+    text = jnp.take_along_axis(data["text"], jnp.asarray(PERM_TEXT_ROWS)[perm][..., None], axis=1)  # [E, 16, 384]
+    return dict(data, text=text, color_perm=perm)
+
+
+def frames_at(data: dict, ep: Array, t: Array) -> Array:
+    """Frames of (ep, t) (any equal shapes) -> [..., h, w, 3] u8, repainted by the episode's colour permutation when
+    ``color_augmented`` made this view (a frame whose episode drew the identity is returned as recorded)."""
+    frames = data["images"][ep, t]
+    if "color_perm" not in data:
+        return frames
+    from envs.render import recolor_blocks
+    from envs.splits import COLOR_RGB
+
+    table = jnp.asarray(COLOR_RGB)
+    sig = jnp.asarray(BLOCK_PERMS)[data["color_perm"][ep]]  # [..., 3]
+    cols = data["block_colors"][ep]  # [..., 3]
+    old = table[cols]  # [..., 3, 3]
+    new = table[jnp.take_along_axis(cols, sig, axis=-1)]  # new_rgb[i] = old_rgb[sigma(i)]
+    n = len(frames.shape) - 3  # leading axes
+    flat = lambda x: x.reshape((-1,) + x.shape[n:])  # noqa: E731
+    out = jax.vmap(recolor_blocks)(flat(frames), flat(data["block_seg"][ep, t]), flat(old), flat(new))
+    return out.reshape(frames.shape)
+
+
+# --------------------------------------------------------------------------------------------------------------------
 # Losses drawn from device data
 # --------------------------------------------------------------------------------------------------------------------
 def wm_loss_fn(cfg: PipelineConfig):
@@ -323,7 +402,7 @@ def _progress_pairs(enc_params, cfg: PipelineConfig, data: dict, k_pair: Array, 
     """``_progress_indices``' pairs under the episode's own instruction, on real latents.
     -> {"z_pos", "z_neg" [n, N, D], "c" [n, 384], "w" []}."""
     pe, hi, lo, w = _progress_indices(data, k_pair, k_pe, n)
-    zz = encode_frames(enc_params, cfg.encoder, jnp.stack([data["images"][pe, hi], data["images"][pe, lo]]))
+    zz = encode_frames(enc_params, cfg.encoder, frames_at(data, jnp.stack([pe, pe]), jnp.stack([hi, lo])))
     return {"z_pos": zz[0], "z_neg": zz[1], "c": data["text"][pe, data["instruction"][pe]], "w": w}
 
 
@@ -353,11 +432,11 @@ def value_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: Arr
     # The first B - n_im examples see real latents, the last n_im latents the world model imagines from t - k.
     n_im = int(round(batch * cfg.imagined_fraction)) if wm_params is not None else 0
     n_re = batch - n_im
-    z = encode_frames(enc_params, cfg.encoder, data["images"][ep[:n_re], t[:n_re]])  # [B - n_im, N, D]
+    z = encode_frames(enc_params, cfg.encoder, frames_at(data, ep[:n_re], t[:n_re]))  # [B - n_im, N, D]
     if n_im:
         e_i, s_i = ep[n_re:], start[n_re:]
         tt = s_i[:, None] + jnp.arange(H)[None]
-        z0 = encode_frames(enc_params, cfg.encoder, data["images"][e_i, s_i])
+        z0 = encode_frames(enc_params, cfg.encoder, frames_at(data, e_i, s_i))
         z_im = _imagine(wm_params, cfg.wm, z0, data["states"][e_i, s_i], data["actions"][e_i[:, None], tt], k[n_re:])
         z = jnp.concatenate([z, z_im.astype(z.dtype)], 0)  # [B, N, D]
     out = {"bce": {"z": z, "c": c, "y": y}}
@@ -374,15 +453,15 @@ def latents_at(cfg: PipelineConfig, data: dict, enc_params, wm_params, ep: Array
     H = cfg.flow.H
     n_re = ep.shape[0] - n_im
     if not n_im:
-        return encode_frames(enc_params, cfg.encoder, data["images"][ep, t])  # [B, N, D]
+        return encode_frames(enc_params, cfg.encoder, frames_at(data, ep, t))  # [B, N, D]
     e_i, t_i = ep[n_re:], t[n_re:]
     k_max = jnp.minimum(H, t_i)  # [n_im]
     k = jnp.clip(1 + jnp.floor(jax.random.uniform(key, t_i.shape) * k_max).astype(jnp.int32), 1, jnp.maximum(k_max, 1))
     k = jnp.where(t_i == 0, 0, k)
     s_i = t_i - k
     # One encoder pass: the real states, then the imagined ones' starting frames.
-    z = encode_frames(enc_params, cfg.encoder, data["images"][jnp.concatenate([ep[:n_re], e_i]),
-                                                             jnp.concatenate([t[:n_re], s_i])])  # [B, N, D]
+    z = encode_frames(enc_params, cfg.encoder, frames_at(data, jnp.concatenate([ep[:n_re], e_i]),
+                                                         jnp.concatenate([t[:n_re], s_i])))  # [B, N, D]
     z0 = z[n_re:]
     tt = jnp.clip(s_i[:, None] + jnp.arange(H)[None], 0, data["actions"].shape[1] - 1)  # steps past k are not read
     z_im = _imagine(wm_params, cfg.wm, z0, data["states"][e_i, s_i], data["actions"][e_i[:, None], tt],
@@ -476,7 +555,7 @@ def td_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: Array,
     ep, t = sample_starts(k_st, data["valid"], H, batch)
     j = jnp.where(jax.random.uniform(k_own, (batch,)) < TD_OWN_FRACTION, data["instruction"][ep],
                   jax.random.randint(k_j, (batch,), 0, data["success"].shape[-1]))
-    z = encode_frames(enc_params, cfg.encoder, data["images"][ep, t])  # [B, N, D]
+    z = encode_frames(enc_params, cfg.encoder, frames_at(data, ep, t))  # [B, N, D]
     s = data["states"][ep, t]
     u = data["actions"][ep[:, None], t[:, None] + jnp.arange(H)[None]]  # [B, H, 7]
     z_hat = jax.vmap(lambda zz, ss, uu: wm.rollout(wm_params, cfg.wm, zz, ss, uu))(z, s, u)  # [B, H, N, D]
@@ -511,6 +590,9 @@ def value_loss_fn(cfg: PipelineConfig):
 
     def loss_fn(params, batch, key):
         data, enc_params, wm_params = batch["data"], batch["enc"], batch.get("wm")
+        if cfg.color_augment > 0:
+            key, k_aug = jax.random.split(key)
+            data = color_augmented(data, k_aug, cfg.color_augment)
         if objective in ("bce_rank", "bce_contrast", "bce"):
             k_b, k_c = jax.random.split(key) if objective == "bce_contrast" else (key, None)
             b = value_batch(cfg, data, enc_params, wm_params, k_b, B)
@@ -794,7 +876,7 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
 
     embed = embedder(text_table)
     print(f"[jvf] loading {len(train_eps)} training episodes of {str(data_dir)!r} onto {jax.devices()[0]}", flush=True)
-    data = load_device_data(ds, train_eps, embed)
+    data = load_device_data(ds, train_eps, embed, block_seg=cfg.color_augment > 0 and "value" in stages)
 
     manifest = _read_manifest(out)
     data_digest = dataset_digest(ds)
@@ -868,6 +950,9 @@ def main(argv=None) -> int:
     ap.add_argument("--value-objective", default=None,
                     help=f"value stage objective, one of {', '.join(VALUE_OBJECTIVES)} (default: the config's, "
                          f"{PipelineConfig.__dataclass_fields__['value_objective'].default})")
+    ap.add_argument("--color-augment", type=float, default=None,
+                    help="value stage: share of episodes shown with permuted block colours at each step (needs a "
+                         "dataset with block masks; default: the config's)")
     ap.add_argument("--budget", default="",
                     help="per-stage training-time caps in s, compilation excluded, e.g. encoder=40,world_model=90")
     ap.add_argument("--ckpt-every", type=int, default=500, help="mid-stage checkpoint period (steps)")
@@ -881,6 +966,8 @@ def main(argv=None) -> int:
                          prior_train=args.prior_steps, value_train=args.value_steps)
         if args.value_objective is not None:
             cfg = dataclasses.replace(cfg, value_objective=args.value_objective)
+        if args.color_augment is not None:
+            cfg = dataclasses.replace(cfg, color_augment=args.color_augment)
         stages = [s for s in args.stages.split(",") if s]
         try:
             budgets = {k: float(v) for k, v in (item.split("=") for item in args.budget.split(",") if item)}

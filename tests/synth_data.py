@@ -9,6 +9,13 @@ from jvf import data
 from jvf.data import GenerateConfig
 
 
+def _corner_masks(hw: int) -> np.ndarray:
+    """uint8 [hw, hw]: 1, 2, 3 on three 2 x 2 patches in the top-left corner, 0 elsewhere."""
+    m = np.zeros((hw, hw), np.uint8)
+    m[0:2, 0:2], m[0:2, 2:4], m[2:4, 0:2] = 1, 2, 3
+    return m
+
+
 def synthetic(root: Path, T: int = 10, E: int = 3, shards: int = 2, hw: int = 8, env: str = "pick") -> Path:
     """A dataset written through the real shard writer, with known successes and one diverged episode."""
     from envs.tasks import ALL_SPECS
@@ -23,6 +30,8 @@ def synthetic(root: Path, T: int = 10, E: int = 3, shards: int = 2, hw: int = 8,
             # frames/states encode (episode, t) so a sample can be traced back to where it came from
             "images": np.broadcast_to(((g[:, None] * 16 + np.arange(T + 1)[None]) % 256).astype(np.uint8)
                                       [:, :, None, None, None], (E, T + 1, hw, hw, 3)).copy(),
+            # block k + 1 covers a fixed 2 x 2 corner patch of every frame (colour augmentation tests)
+            "block_seg": np.broadcast_to(_corner_masks(hw), (E, T + 1, hw, hw)).copy(),
             "states": np.stack([np.broadcast_to(g[:, None], (E, T + 1)), np.broadcast_to(np.arange(T + 1), (E, T + 1))]
                                + [np.zeros((E, T + 1))] * 5, -1).astype(np.float32),
             "actions": rng.normal(size=(E, T, 7)).astype(np.float32),

@@ -180,6 +180,69 @@ def test_blocks_by_color_keys_positions_by_what_the_frame_shows():
     assert r2_idx.mean() < 0.5
 
 
+def test_colour_permutation_rows_say_the_new_colours():
+    """PERM_TEXT_ROWS against the oracle: the scene's 16 texts rendered afresh from the permuted block colours."""
+    from envs import language as lang
+    from envs.tasks import ALL_SPECS, TASK_NAMES
+
+    def texts(bcol, wcol):  # one phrasing per task, so that rows differ only by what they name
+        return [lang.render_text(TASK_NAMES[t], bcol[a], wcol[b] if TASK_NAMES[t] == "place" else bcol[b], phrasing=3)
+                for t, a, b in ALL_SPECS]
+
+    perms, rows = pipeline.BLOCK_PERMS, pipeline.PERM_TEXT_ROWS
+    assert perms.shape == (6, 3) and rows.shape == (6, 16)
+    np.testing.assert_array_equal(perms[0], [0, 1, 2])
+    np.testing.assert_array_equal(rows[0], np.arange(16))
+    assert len({tuple(r) for r in rows}) == 6 and all(sorted(r) == list(range(16)) for r in rows)
+    bcol, wcol = np.array([4, 0, 2]), np.array([5, 1])
+    old = texts(bcol, wcol)
+    for sig, row in zip(perms, rows):
+        assert [old[r] for r in row] == texts(bcol[sig], wcol)
+
+
+def test_frames_at_repaints_the_blocks_of_permuted_episodes():
+    """color_augmented + frames_at on frames shaded like the renderer (clip(albedo * shade)): block pixels come back
+    in the permuted colours under the same shade, other pixels and identity episodes untouched, texts permuted."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs.splits import COLOR_RGB
+
+    rng = np.random.default_rng(0)
+    E, T, hw = 6, 3, 8
+    cols = np.stack([rng.permutation(6)[:3] for _ in range(E)]).astype(np.int32)  # [E, 3]
+    seg = rng.integers(0, 4, size=(E, T, hw, hw)).astype(np.uint8)
+    shade = rng.uniform(0.4, 1.3, size=(E, T, hw, hw))
+    albedo = np.where((seg > 0)[..., None], COLOR_RGB[cols[np.arange(E)[:, None, None, None],
+                                                           np.maximum(seg.astype(int) - 1, 0)]], 0.5)
+    img = (np.clip(albedo * shade[..., None], 0, 1) * 255 + 0.5).astype(np.uint8)  # [E, T, hw, hw, 3]
+    text = rng.normal(size=(E, 16, 4)).astype(np.float32)
+    data = {"images": jnp.asarray(img), "block_seg": jnp.asarray(seg), "block_colors": jnp.asarray(cols),
+            "text": jnp.asarray(text)}
+    assert pipeline.frames_at(data, jnp.array([1]), jnp.array([2])).shape == (1, hw, hw, 3)
+    with pytest.raises(pipeline.PipelineError, match="block masks"):
+        pipeline.color_augmented({k: v for k, v in data.items() if k != "block_seg"}, jax.random.key(0), 1.0)
+    aug = pipeline.color_augmented(data, jax.random.key(1), 1.0)
+    perm = np.asarray(aug["color_perm"])
+    assert (perm > 0).all()  # prob 1: every episode permuted (never the identity)
+    np.testing.assert_array_equal(np.asarray(aug["text"]), text[np.arange(E)[:, None], pipeline.PERM_TEXT_ROWS[perm]])
+    ep, t = np.repeat(np.arange(E), T), np.tile(np.arange(T), E)
+    got = np.asarray(pipeline.frames_at(aug, jnp.asarray(ep), jnp.asarray(t)))  # [E T, hw, hw, 3]
+    new_cols = np.take_along_axis(cols, pipeline.BLOCK_PERMS[perm], axis=1)  # [E, 3]
+    new_albedo = np.where((seg > 0)[..., None], COLOR_RGB[new_cols[np.arange(E)[:, None, None, None],
+                                                                   np.maximum(seg.astype(int) - 1, 0)]], 0.5)
+    want = (np.clip(new_albedo * shade[..., None], 0, 1) * 255 + 0.5).astype(np.uint8).reshape(got.shape)
+    err = np.abs(got.astype(int) - want.astype(int))
+    assert err.max() <= 6 and err.mean() < 0.5, (err.max(), err.mean())
+    off = (seg == 0).reshape(-1, hw, hw)
+    np.testing.assert_array_equal(got[off], img.reshape(got.shape)[off])
+    assert (got != img.reshape(got.shape)).any()
+    none = pipeline.color_augmented(data, jax.random.key(1), 0.0)
+    assert (np.asarray(none["color_perm"]) == 0).all()
+    np.testing.assert_array_equal(np.asarray(pipeline.frames_at(none, jnp.asarray(ep), jnp.asarray(t))),
+                                  img.reshape(got.shape))
+
+
 def test_text_table_round_trip(tmp_path):
     texts = ["open the drawer", "pick up the red block"]
     enc = language.default_encoder()

@@ -6,11 +6,12 @@ from __future__ import annotations
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from envs import render_check, scene, splits
-from envs.render import RenderConfig, Renderer
+from envs.render import RenderConfig, Renderer, recolor_blocks
 
 FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "native_render.npz")
 
@@ -51,6 +52,34 @@ def test_rgb_frame_and_colours(renderer, reset_step):
         got = pix.mean(0) / (pix.mean(0).sum() + 1e-6)
         ref = want / want.sum()
         assert np.abs(got - ref).max() < 0.08, (i, got, ref)
+
+
+def test_block_mask_and_recolouring_match_a_fresh_render(renderer, reset_step):
+    """render_with_blocks' mask is the segmentation of the blocks; recolor_blocks with permuted block colours
+    reproduces the frame rendered afresh in those colours (the oracle), up to 8-bit rounding."""
+    env, r = renderer
+    _, s0, _ = reset_step
+    img, mask = jax.jit(r.render_with_blocks)(s0)
+    img, mask = np.asarray(img), np.asarray(mask)
+    np.testing.assert_array_equal(img, np.asarray(jax.jit(r.render)(s0)))
+    seg = np.asarray(jax.jit(r.segment)(s0))
+    m = env.mj_model
+    want = np.zeros_like(mask)
+    for i in range(scene.NUM_BLOCKS):
+        want[seg == m.geom(f"block{i}").id] = i + 1
+    np.testing.assert_array_equal(mask, want)
+    assert mask.dtype == np.uint8 and (mask > 0).sum() >= 9
+    old = np.asarray(s0.info["scene"]["block_color"])
+    new = old[np.array([2, 0, 1])]  # a cyclic permutation: every block changes colour
+    sc = dict(s0.info["scene"], block_color=jnp.asarray(new, s0.info["scene"]["block_color"].dtype))
+    fresh = np.asarray(jax.jit(r.render)(s0.replace(info=dict(s0.info, scene=sc))))
+    table = jnp.asarray(splits.COLOR_RGB)
+    got = np.asarray(recolor_blocks(jnp.asarray(img), jnp.asarray(mask), table[old], table[new]))
+    diff = np.abs(got.astype(int) - fresh.astype(int))
+    assert (got[mask == 0] == img[mask == 0]).all()
+    assert (fresh[mask > 0] != img[mask > 0]).any()  # the recolouring is not vacuous
+    assert diff.max() <= 6, f"max channel error {diff.max()} (8-bit levels)"
+    assert diff[mask > 0].mean() < 1.0
 
 
 def test_config_bounds():

@@ -46,6 +46,46 @@ def test_objective_trains_the_value_stage(tiny_run, tmp_path, objective):
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(params))
 
 
+def test_colour_augment_experiment_trains_each_share_and_refuses_maskless_data(tiny_run, tmp_path, capsys):
+    """experiments.color_augment: one value stage per share, the share recorded in each manifest and the JSON rows,
+    every variant scored on the same held-out episodes; a dataset without block masks is refused, by the pipeline
+    and by the script, with a message naming them."""
+    from experiments import color_augment
+    from jvf import data as data_mod
+
+    ds, out, cfg, _ = tiny_run
+    res_path = tmp_path / "res.json"
+    argv = ["--ckpt", str(out), "--data", str(ds), "--out", str(res_path), "--work", str(tmp_path / "work"),
+            "--augment", "0,1", "--value-steps", "3", "--heldout-fraction", "0.5", "--no-progress"]
+    assert color_augment.main(argv) == 0
+    res = json.loads(res_path.read_text())
+    assert [r["color_augment"] for r in res["rows"]] == [0.0, 1.0]
+    assert res["heldout_episodes"] == 4 and res["train_episodes"] == 4 and res["same_data_as_ckpt"] is True
+    for r in res["rows"]:
+        man = json.loads((Path(r["checkpoint_dir"]) / pipeline.MANIFEST).read_text())
+        assert man["configs"]["fields"]["color_augment"] == r["color_augment"]
+        assert r["train_steps"] == 3 and np.isfinite(r["train_final_metrics"]["loss"])
+        assert 0.0 <= r["metrics"]["auc_real"] <= 1.0
+    assert (tmp_path / "res.md").read_text().count("\n| ") == 3  # header + 2 rows
+    # The same dataset with its block masks removed, as written before they existed.
+    old = tmp_path / "old"
+    shutil.copytree(ds, old)
+    m = json.loads((old / "manifest.json").read_text())
+    for sh in m["shards"]:
+        del sh["sha256"]["block_seg.npy"]
+        (old / sh["name"] / "block_seg.npy").unlink()
+    (old / "manifest.json").write_text(json.dumps(m))
+    assert data_mod.Dataset(old).optional_fields == ()
+    acfg = dataclasses.replace(cfg, color_augment=1.0)
+    with pytest.raises(pipeline.PipelineError, match="no block masks"):
+        pipeline.run("drawer", old, _frozen_copy(out, tmp_path / "d2"), acfg, stages=["value"], progress=False)
+    capsys.readouterr()
+    assert color_augment.main(["--ckpt", str(out), "--data", str(old), "--out", str(tmp_path / "x.json")]) == 2
+    assert "has no block masks" in capsys.readouterr().err
+    assert color_augment.main(argv[:8] + ["--augment", "0,2"]) == 2
+    assert "--augment must be" in capsys.readouterr().err
+
+
 def test_cli_flag_round_trips_and_another_objective_is_refused(tiny_run, tmp_path, capsys):
     ds, out, _, _ = tiny_run
     dst = _frozen_copy(out, tmp_path / "drawer")

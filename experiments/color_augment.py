@@ -1,0 +1,148 @@
+"""Colour augmentation for the value (issue 6, instruction discrimination): does repainting the blocks help the value
+tell the wrong-colour distractors from the episode's own instruction?
+
+    python -m experiments.color_augment --ckpt checkpoints/pick --data data/pick_seg_seed2 --augment 0,0.5 \
+        --heldout-fraction 0.25 --out experiments/results/color_augment_pick_cpu.json
+
+For each share p of ``--augment`` the value stage is trained from scratch into ``--work``/aug_<p>/ by
+``jvf.pipeline.run`` (``stages=["value"]``) with the checkpoint's config, seed, objective, steps and batch and
+``color_augment = p``, on top of the checkpoint's frozen encoder and world model (copied there, never retrained). p = 0
+is the baseline: the same training without augmentation. ``--data`` must hold block masks (datasets generated since
+``block_seg`` exists); it need not be the checkpoint's training data (the encoder and world model are then scored on
+scenes they never saw, which the JSON records). Every variant trains on the same first episodes of ``--data`` and is
+scored by ``jvf.evaluate.value_metrics`` on its last ``--heldout-fraction`` (never trained on by any variant):
+success AUC (real and imagined latents), own instruction first among the 16 scene instructions in success states
+(with the share of misses that pick the same task on another block), and progress rho. Writes the JSON (``--out``) and
+a markdown table beside it.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+from experiments.common import provenance, write_json
+from experiments.value_objectives import FROZEN, _dirty_files, _fmt, prepare
+from jvf import checkpoint, evaluate, pipeline
+
+
+def markdown(res: dict) -> str:
+    lines = [f"# Colour augmentation of the value on `{res['data']}` (held-out episodes)", "",
+             f"`{res['provenance']['command']}`", "",
+             f"Git revision {res['provenance']['git_revision']}; config `{res['config']}`, objective "
+             f"`{res['objective']}`, value stage {res['steps']} steps, batch {res['batch']}, seed {res['seed']}, on the "
+             f"frozen encoder and world model of `{res['ckpt']}` (trained on this dataset: "
+             f"{res['same_data_as_ckpt']}); {res['train_episodes']} training and {res['heldout_episodes']} held-out "
+             f"episodes; {res['provenance']['device']} ({res['provenance']['backend']}).", "",
+             "| color_augment | AUC real | AUC imagined | own instruction first | misses: same task, other block | "
+             "progress rho | success states | train s |", "|---|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        m = r["metrics"]
+        lines.append(f"| {r['color_augment']} | {_fmt(m.get('auc_real'))} | {_fmt(m.get('auc_imagined'))} | "
+                     f"{_fmt(m.get('own_ranks_first'))} | {_fmt(m.get('not_first_same_task_other_object'))} | "
+                     f"{_fmt(m.get('progress_spearman_mean'))} | {m.get('success_states')} | "
+                     f"{r['train_seconds']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ap = argparse.ArgumentParser(prog="python -m experiments.color_augment", description=__doc__.split("\n")[0])
+    ap.add_argument("--ckpt", required=True, help="checkpoint dir whose encoder and world model are reused, frozen")
+    ap.add_argument("--data", required=True, help="a dataset with block masks (block_seg)")
+    ap.add_argument("--out", required=True, help="result JSON (the markdown table goes beside it)")
+    ap.add_argument("--work", default=None, help="where the per-variant checkpoint dirs go "
+                                                 "(default runs/color_augment/<data dir name>)")
+    ap.add_argument("--augment", default="0,0.5", help="comma-separated color_augment shares, e.g. 0,0.5")
+    ap.add_argument("--value-steps", type=int, default=None, help="default: the checkpoint config's")
+    ap.add_argument("--value-objective", default=None, help="default: the checkpoint config's")
+    ap.add_argument("--heldout-fraction", type=float, default=None, help="default: the checkpoint config's")
+    ap.add_argument("--text-table", default=None)
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    import jvf
+    from jvf import data as data_mod
+
+    jvf.enable_compilation_cache()
+
+    def fail(msg: str) -> int:
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+
+    try:
+        shares = [float(x) for x in args.augment.split(",") if x]
+    except ValueError:
+        return fail(f"--augment must be comma-separated numbers in [0, 1], got {args.augment!r}")
+    if not shares or any(not 0.0 <= p <= 1.0 for p in shares):
+        return fail(f"--augment must be comma-separated numbers in [0, 1], got {args.augment!r}")
+    ckpt, data_dir = Path(args.ckpt), Path(args.data)
+    src = pipeline._read_manifest(ckpt)
+    if not src or any(not pipeline.stage_done(ckpt, s) for s in FROZEN):
+        return fail(f"{ckpt} has no manifest or lacks the {' and '.join(FROZEN)} stages")
+    try:
+        ds = data_mod.Dataset(data_dir)
+    except data_mod.DataError as e:
+        return fail(f"dataset: {e}")
+    if "block_seg" not in ds.optional_fields:
+        return fail(f"{data_dir} has no block masks (written before block_seg existed); regenerate it")
+    try:
+        base = pipeline.get_config(src["config"], value_train=args.value_steps)
+        if args.value_objective is not None:
+            base = dataclasses.replace(base, value_objective=args.value_objective)
+        if args.heldout_fraction is not None:
+            base = dataclasses.replace(base, heldout_fraction=args.heldout_fraction)
+            if not 0.0 < args.heldout_fraction < 1.0:
+                raise pipeline.PipelineError(f"--heldout-fraction must be in (0, 1), got {args.heldout_fraction}")
+    except pipeline.PipelineError as e:
+        return fail(str(e))
+    digest = pipeline.dataset_digest(ds)
+    work = Path(args.work) if args.work else Path("runs") / "color_augment" / data_dir.name
+    command = "python -m experiments.color_augment " + " ".join(argv)
+
+    runs = []
+    for p in shares:
+        out = work / f"aug_{p:g}"
+        prepare(ckpt, out, src)
+        cfg = dataclasses.replace(base, color_augment=p)
+        print(f"[jvf] value stage with color_augment={p:g} -> {out}", flush=True)
+        try:
+            man = pipeline.run(src["env"], data_dir, out, cfg, stages=["value"], text_table=args.text_table,
+                               progress=not args.no_progress, command=command)
+        except (pipeline.PipelineError, checkpoint.CheckpointError) as e:
+            return fail(str(e))
+        runs.append((p, out, man["stages"]["value"]))
+
+    train_eps, held_eps = pipeline.split_episodes(len(ds), base.heldout_fraction)
+    from jvf.language import embedder
+
+    held = pipeline.load_device_data(ds, held_eps, embedder(args.text_table))
+    enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
+    wm_params, wcfg = pipeline.load_stage(ckpt, "world_model")
+    rows = []
+    for p, out, st in runs:
+        v_params, vcfg = pipeline.load_stage(out, "value", base.value)
+        print(f"[jvf] evaluating color_augment={p:g} on {len(held_eps)} held-out episodes", flush=True)
+        m = evaluate.value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held, H=vcfg.horizon, seed=0)
+        rows.append({"color_augment": p, "metrics": m, "train_seconds": st["metrics"]["seconds"],
+                     "train_steps": st["metrics"]["steps_done"], "train_final_metrics": st["metrics"],
+                     "train_git_revision": st["git_revision"], "train_command": st["command"],
+                     "checkpoint_dir": str(out)})
+
+    res = {"provenance": dict(provenance(), command=command), "ckpt": str(ckpt), "data": str(data_dir),
+           "data_digest": digest, "same_data_as_ckpt": digest == src.get("data_digest"), "config": base.name,
+           "objective": base.value_objective, "steps": base.value_train.steps, "batch": base.value_train.batch,
+           "seed": base.seed, "heldout_fraction": base.heldout_fraction, "train_episodes": int(len(train_eps)),
+           "heldout_episodes": int(len(held_eps)),
+           "frozen_stages_from": {s: src["stages"].get(s, {}).get("git_revision") for s in FROZEN},
+           "git_dirty_files": _dirty_files(), "rows": rows}
+    write_json(args.out, res)
+    md = str(Path(args.out).with_suffix(".md"))
+    checkpoint.atomic_write(md, markdown(res).encode())
+    print(f"[jvf] wrote {md}")
+    print(markdown(res))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
