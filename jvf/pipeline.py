@@ -21,6 +21,10 @@ skipped, so a killed run resumes at the first unfinished stage):
                  bce       the success BCE alone (seed 4.1);
                  rank      preference ranking alone, pairs from the success signal (seed 4.2);
                  td        r by success BCE, V and Q bootstrapped through world-model rollouts (seed 4.3).
+               ``--color-augment p`` (``PipelineConfig.color_augment``): at every step a share p of the episodes is
+               shown with its three block colours permuted. Frames are repainted through the dataset's block masks
+               (``envs.render.recolor_blocks``), each scene instruction's text is swapped for the one that names the
+               new colours, and the labels stay: same geometry, other colour words succeed.
 
 The whole dataset lives on the accelerator (uint8 frames), batches are drawn inside the jitted step, and the frozen
 encoder runs inside the step, so a training step never waits on the host. Episodes are split by index: the last
