@@ -10,7 +10,8 @@ For each share p of ``--augment`` the value stage is trained from scratch into `
 is the baseline: the same training without augmentation. ``--data`` must hold block masks (datasets generated since
 ``block_seg`` exists); it need not be the checkpoint's training data (the encoder and world model are then scored on
 scenes they never saw, which the JSON records). Every variant trains on the same first episodes of ``--data`` and is
-scored by ``jvf.evaluate.value_metrics`` on its last ``--heldout-fraction`` (never trained on by any variant):
+scored by ``jvf.evaluate.value_metrics`` on its last ``--heldout-fraction`` (never trained on by any variant), or
+with ``--eval-data`` on every episode of another dataset (fresh scenes):
 success AUC (real and imagined latents), own instruction first among the 16 scene instructions in success states
 (with the share of misses that pick the same task on another block), and progress rho. Writes the JSON (``--out``) and
 a markdown table beside it.
@@ -22,19 +23,22 @@ import dataclasses
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from experiments.common import provenance, write_json
 from experiments.value_objectives import FROZEN, _dirty_files, _fmt, prepare
 from jvf import checkpoint, evaluate, pipeline
 
 
 def markdown(res: dict) -> str:
-    lines = [f"# Colour augmentation of the value on `{res['data']}` (held-out episodes)", "",
+    where = "held-out episodes" if res["eval_data"] == res["data"] else f"all episodes of `{res['eval_data']}`"
+    lines = [f"# Colour augmentation of the value trained on `{res['data']}`, scored on {where}", "",
              f"`{res['provenance']['command']}`", "",
              f"Git revision {res['provenance']['git_revision']}; config `{res['config']}`, objective "
              f"`{res['objective']}`, value stage {res['steps']} steps, batch {res['batch']}, seed {res['seed']}, on the "
              f"frozen encoder and world model of `{res['ckpt']}` (trained on this dataset: "
              f"{res['same_data_as_ckpt']}); {res['train_episodes']} training and {res['heldout_episodes']} held-out "
-             f"episodes; {res['provenance']['device']} ({res['provenance']['backend']}).", "",
+             f"episodes (scored); {res['provenance']['device']} ({res['provenance']['backend']}).", "",
              "| color_augment | AUC real | AUC imagined | own instruction first | misses: same task, other block | "
              "progress rho | success states | train s |", "|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
@@ -58,6 +62,9 @@ def main(argv=None) -> int:
     ap.add_argument("--value-steps", type=int, default=None, help="default: the checkpoint config's")
     ap.add_argument("--value-objective", default=None, help="default: the checkpoint config's")
     ap.add_argument("--heldout-fraction", type=float, default=None, help="default: the checkpoint config's")
+    ap.add_argument("--eval-data", default=None,
+                    help="score on every episode of this other dataset (fresh scenes) instead of --data's held-out "
+                         "episodes")
     ap.add_argument("--text-table", default=None)
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
@@ -97,6 +104,15 @@ def main(argv=None) -> int:
     except pipeline.PipelineError as e:
         return fail(str(e))
     digest = pipeline.dataset_digest(ds)
+    eval_ds, eval_digest = ds, digest
+    if args.eval_data is not None:
+        try:
+            eval_ds = data_mod.Dataset(args.eval_data)
+        except data_mod.DataError as e:
+            return fail(f"--eval-data: {e}")
+        eval_digest = pipeline.dataset_digest(eval_ds)
+        if eval_digest == digest or eval_ds.config["env"] != ds.config["env"]:
+            return fail("--eval-data must be another dataset of the same env")
     work = Path(args.work) if args.work else Path("runs") / "color_augment" / data_dir.name
     command = "python -m experiments.color_augment " + " ".join(argv)
 
@@ -116,7 +132,9 @@ def main(argv=None) -> int:
     train_eps, held_eps = pipeline.split_episodes(len(ds), base.heldout_fraction)
     from jvf.language import embedder
 
-    held = pipeline.load_device_data(ds, held_eps, embedder(args.text_table))
+    if eval_ds is not ds:
+        held_eps = np.arange(len(eval_ds))
+    held = pipeline.load_device_data(eval_ds, held_eps, embedder(args.text_table))
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
     wm_params, wcfg = pipeline.load_stage(ckpt, "world_model")
     rows = []
@@ -133,7 +151,8 @@ def main(argv=None) -> int:
            "data_digest": digest, "same_data_as_ckpt": digest == src.get("data_digest"), "config": base.name,
            "objective": base.value_objective, "steps": base.value_train.steps, "batch": base.value_train.batch,
            "seed": base.seed, "heldout_fraction": base.heldout_fraction, "train_episodes": int(len(train_eps)),
-           "heldout_episodes": int(len(held_eps)),
+           "heldout_episodes": int(len(held_eps)), "eval_data": args.eval_data or str(data_dir),
+           "eval_data_digest": eval_digest,
            "frozen_stages_from": {s: src["stages"].get(s, {}).get("git_revision") for s in FROZEN},
            "git_dirty_files": _dirty_files(), "rows": rows}
     write_json(args.out, res)
