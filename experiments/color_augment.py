@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import provenance, write_json
+from experiments.common import provenance, write_json_and_markdown
 from experiments.value_objectives import FROZEN, _dirty_files, _fmt, prepare
 from jvf import checkpoint, evaluate, pipeline
 
@@ -47,6 +47,8 @@ def markdown(res: dict) -> str:
                      f"{_fmt(m.get('own_ranks_first'))} | {_fmt(m.get('not_first_same_task_other_object'))} | "
                      f"{_fmt(m.get('progress_spearman_mean'))} | {m.get('success_states')} | "
                      f"{r['train_seconds']:.0f} |")
+    if res.get("git_dirty_files"):
+        lines += ["", f"Uncommitted tracked files at run time: {', '.join(res['git_dirty_files'])}."]
     return "\n".join(lines) + "\n"
 
 
@@ -155,11 +157,7 @@ def main(argv=None) -> int:
            "eval_data_digest": eval_digest,
            "frozen_stages_from": {s: src["stages"].get(s, {}).get("git_revision") for s in FROZEN},
            "git_dirty_files": _dirty_files(), "rows": rows}
-    write_json(args.out, res)
-    md = str(Path(args.out).with_suffix(".md"))
-    checkpoint.atomic_write(md, markdown(res).encode())
-    print(f"[jvf] wrote {md}")
-    print(markdown(res))
+    write_json_and_markdown(args.out, res, markdown(res))
     return 0
 
 

@@ -33,3 +33,16 @@ def write_json(path: str, payload: dict) -> None:
         json.dump(payload, f, indent=1)
     os.replace(tmp, path)
     print(f"[jvf] wrote {path}")
+
+
+def write_json_and_markdown(path: str, payload: dict, markdown: str) -> None:
+    """``write_json(path, payload)``, then the markdown table beside it (same name, ``.md``, atomic) and on stdout."""
+    from pathlib import Path
+
+    from jvf import checkpoint
+
+    write_json(path, payload)
+    md = str(Path(path).with_suffix(".md"))
+    checkpoint.atomic_write(md, markdown.encode())
+    print(f"[jvf] wrote {md}")
+    print(markdown)

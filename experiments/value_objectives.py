@@ -31,7 +31,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from experiments.common import provenance, write_json
+from experiments.common import provenance, write_json_and_markdown
 from jvf import checkpoint, evaluate, pipeline
 
 FROZEN = ("encoder", "world_model")
@@ -203,11 +203,7 @@ def main(argv=None) -> int:
                    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
         res["bce_rank_max_param_diff_vs_shipped"] = diff
         res["bce_rank_reproduces_shipped"] = diff == 0.0
-    write_json(args.out, res)
-    md = str(Path(args.out).with_suffix(".md"))
-    checkpoint.atomic_write(md, markdown(res).encode())
-    print(f"[jvf] wrote {md}")
-    print(markdown(res))
+    write_json_and_markdown(args.out, res, markdown(res))
     return 0
 
 

@@ -84,6 +84,8 @@ def test_colour_augment_experiment_trains_each_share_and_refuses_maskless_data(t
     assert "has no block masks" in capsys.readouterr().err
     assert color_augment.main(argv[:8] + ["--augment", "0,2"]) == 2
     assert "--augment must be" in capsys.readouterr().err
+    assert color_augment.main(argv + ["--eval-data", str(ds)]) == 2  # refused before any training
+    assert "--eval-data must be another dataset" in capsys.readouterr().err
 
 
 def test_cli_flag_round_trips_and_another_objective_is_refused(tiny_run, tmp_path, capsys):
