@@ -64,6 +64,7 @@ def main(argv=None) -> int:
     ap.add_argument("--value-steps", type=int, default=None, help="default: the checkpoint config's")
     ap.add_argument("--value-objective", default=None, help="default: the checkpoint config's")
     ap.add_argument("--heldout-fraction", type=float, default=None, help="default: the checkpoint config's")
+    ap.add_argument("--seed", type=int, default=None, help="value-stage seed (default: the checkpoint config's)")
     ap.add_argument("--eval-data", default=None,
                     help="score on every episode of this other dataset (fresh scenes) instead of --data's held-out "
                          "episodes")
@@ -99,6 +100,8 @@ def main(argv=None) -> int:
         base = pipeline.get_config(src["config"], value_train=args.value_steps)
         if args.value_objective is not None:
             base = dataclasses.replace(base, value_objective=args.value_objective)
+        if args.seed is not None:
+            base = dataclasses.replace(base, seed=args.seed)
         if args.heldout_fraction is not None:
             base = dataclasses.replace(base, heldout_fraction=args.heldout_fraction)
             if not 0.0 < args.heldout_fraction < 1.0:
