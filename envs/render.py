@@ -220,9 +220,8 @@ class Renderer:
         """-> (uint8 [H, W, 3] image, uint8 [H, W] block mask: k + 1 where pixel shows block k, 0 elsewhere), from
         one trace. The mask lets ``recolor_blocks`` repaint the blocks afterwards (colour augmentation)."""
         img, slot, hit = self._image(state)
-        k = jnp.argmax(slot[:, None] == jnp.asarray(self.block_slots)[None], axis=1)  # [P]
-        is_block = hit & (slot[:, None] == jnp.asarray(self.block_slots)[None]).any(1)
-        mask = jnp.where(is_block, k + 1, 0).astype(jnp.uint8)
+        match = (slot[:, None] == jnp.asarray(self.block_slots)[None]) & hit[:, None]  # [P, NUM_BLOCKS]
+        mask = jnp.where(match.any(1), jnp.argmax(match, axis=1) + 1, 0).astype(jnp.uint8)
         return img, mask.reshape(self.cfg.height, self.cfg.width)
 
     def segment(self, state) -> jax.Array:
@@ -238,8 +237,9 @@ def recolor_blocks(image: jax.Array, block_mask: jax.Array, old_rgb: jax.Array, 
 
     The renderer shades a block pixel as clip(albedo * shade) with one scalar shade per pixel. The shade is recovered
     by least squares over the unsaturated channels (all channels if every one is saturated), then the new albedo is
-    shaded the same way. Pixels off the blocks, and those of a block whose colour stays, are returned unchanged. Exact up to 8-bit rounding where a channel
-    is unsaturated; ``tests/test_render.py`` compares with a fresh render in the new colours.
+    shaded the same way. Pixels off the blocks, and those of a block whose colour stays, are returned unchanged.
+    Exact up to 8-bit rounding where a channel is unsaturated; ``tests/test_render.py`` compares with a fresh render
+    in the new colours.
     """
     px = image.astype(jnp.float32) / 255.0  # [H, W, 3]
     k = jnp.clip(block_mask.astype(jnp.int32) - 1, 0, old_rgb.shape[0] - 1)  # [H, W]

@@ -103,9 +103,9 @@ def main(argv=None) -> int:
         if args.seed is not None:
             base = dataclasses.replace(base, seed=args.seed)
         if args.heldout_fraction is not None:
-            base = dataclasses.replace(base, heldout_fraction=args.heldout_fraction)
             if not 0.0 < args.heldout_fraction < 1.0:
                 raise pipeline.PipelineError(f"--heldout-fraction must be in (0, 1), got {args.heldout_fraction}")
+            base = dataclasses.replace(base, heldout_fraction=args.heldout_fraction)
     except pipeline.PipelineError as e:
         return fail(str(e))
     digest = pipeline.dataset_digest(ds)

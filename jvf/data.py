@@ -336,9 +336,9 @@ def _check_shard_arrays(arrays: Mapping[str, np.ndarray], T: int, hw: int, where
     E = None
     dims = {"T1": T + 1, "T": T, "H": hw, "W": hw}
     for name, (dtype, shape) in FIELDS.items():
-        if name not in arrays and allow_optional_missing and name in OPTIONAL_FIELDS:
-            continue
         if name not in arrays:
+            if allow_optional_missing and name in OPTIONAL_FIELDS:
+                continue
             raise DataError(f"{where}: field {name!r} is missing")
         arr = arrays[name]
         want = tuple(dims.get(d, d) for d in shape)
