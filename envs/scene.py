@@ -211,8 +211,15 @@ def _pairs_xml() -> str:
     return "\n    ".join(rows)
 
 
-CAMERAS = {  # name: (position, look-at target)
-    "front": ((0.50, -0.80, 0.62), (0.52, 0.02, 0.06)),
+# name: (position, look-at target, vertical field of view in degrees). Both look across the table from the robot's
+# right (-y). "front" (the first camera, used by the shipped checkpoints) frames the whole table with the cabinet; a
+# block covers about 15 px of a 64x64 frame, and about 3 px once it is held, since the fingers then hide it.
+# "near" sits closer and a little toward the cabinet (+x), so that the fingers no longer line up with the view: a
+# block covers about 35 px, and the held block about 19 px, median over 299 success states of 8 pick episodes
+# (experiments/camera_visibility.py).
+CAMERAS = {
+    "front": ((0.50, -0.80, 0.62), (0.52, 0.02, 0.06), 50.0),
+    "near": ((0.62, -0.58, 0.45), (0.45, 0.0, 0.08), 48.0),
 }
 
 
@@ -222,7 +229,7 @@ def _cam_pos(name: str) -> str:
 
 def _cam_xyaxes(name: str) -> str:
     """MuJoCo camera axes (x right, y up; it looks along -z) for a camera at pos looking at target."""
-    pos, tgt = (np.asarray(v, np.float64) for v in CAMERAS[name])
+    pos, tgt = (np.asarray(v, np.float64) for v in CAMERAS[name][:2])
     fwd = (tgt - pos) / np.linalg.norm(tgt - pos)
     right = np.cross(fwd, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
@@ -242,6 +249,8 @@ def scene_xml(*, timestep: float = 0.005) -> str:
     default_el = assets.find("default")
     default_txt = ET.tostring(default_el, encoding="unicode")
     blocks = "".join(_block_xml(i) for i in range(NUM_BLOCKS))
+    cameras = "\n    ".join(f'<camera name="{n}" pos="{_cam_pos(n)}" xyaxes="{_cam_xyaxes(n)}" fovy="{c[2]:g}"/>'
+                           for n, c in CAMERAS.items())
     bowls = "".join(_bowl_xml(i) for i in range(NUM_BOWLS))
     act = []
     for j, (kp, fr) in enumerate([(1500, 87), (1500, 87), (1500, 87), (1500, 87), (400, 12), (400, 12), (400, 12)]):
@@ -266,7 +275,7 @@ def scene_xml(*, timestep: float = 0.005) -> str:
   {default_txt}
   <worldbody>
     <light name="key" directional="true" pos="0 0 2" dir="0.3 0.2 -1" diffuse="0.8 0.8 0.8" castshadow="false"/>
-    <camera name="front" pos="{_cam_pos('front')}" xyaxes="{_cam_xyaxes('front')}" fovy="50"/>
+    {cameras}
     <geom name="floor" type="plane" size="0 0 0.05" material="floor_mat" group="{RENDER_GROUP}" contype="0"
           conaffinity="0" condim="3"/>
     {_panda_chain_xml()}

@@ -6,6 +6,7 @@
 # .jvf_text (python -m jvf.language table .jvf_text/minilm_table.npz). Each step has its own time limit so one slow
 # step cannot take the others down; what a step finished is kept.
 # Before the first call: ../shared/tools/device-wheels.sh && python -m experiments.slim_device_wheels (fits 64 MiB).
+# CAMERA=near renders the data (and so every later closed loop of these checkpoints) from envs.scene.CAMERAS["near"].
 # Pass JVF_GIT_REV=<the local HEAD> in the run command: the device's copy of .git may be stale, and every JSON,
 # manifest and log records that revision.
 set -u
@@ -13,7 +14,7 @@ ENV=${1:-drawer}; EPISODES=${2:-1024}; TAG=gpu_run
 . experiments/gpu_lib.sh
 T=.jvf_text/minilm_table.npz; D=/tmp/data/$ENV; C=${CKPT_ROOT:-gpu_checkpoints}/$ENV  # never the shipped checkpoints/
 step data "${DATA_S:-140}" python3 -m jvf.data generate --env "$ENV" --episodes "$EPISODES" --batch 256 \
-  --shard-episodes 256 --out "$D" --no-progress --log-fraction 0.004 --log-dir "$OUT/mcap"
+  --shard-episodes 256 --camera "${CAMERA:-front}" --out "$D" --no-progress --log-fraction 0.004 --log-dir "$OUT/mcap"
 # BUDGET caps each stage's training time (compilation excluded; a cut stage is final); BUDGET= (empty) trains the
 # configured steps. The stage pauses cleanly 20 s before the step's limit; on the same warm machine, the next call
 # continues it (jvf.pipeline --pause-after, exit code 3 = paused).

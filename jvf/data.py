@@ -188,6 +188,10 @@ class GenerateConfig:
             raise DataError(f"steps must be a positive int or None, got {self.steps!r}")
         if not isinstance(self.image_size, int) or not 8 <= self.image_size <= 224:
             raise DataError(f"image_size must be an int in [8, 224], got {self.image_size!r}")
+        from envs import scene
+
+        if self.camera not in scene.CAMERAS:
+            raise DataError(f"camera={self.camera!r} is unknown; cameras: {', '.join(scene.CAMERAS)}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**32:
             raise DataError(f"seed must be an int in [0, 2**32), got {self.seed!r}")
 
@@ -516,8 +520,8 @@ def _log_episodes(cfg: GenerateConfig, arrays: Mapping[str, np.ndarray], texts: 
         bcol, wcol = arrays["block_colors"][e], arrays["bowl_colors"][e]
         b_col = wcol[spec[2]] if task == "place" else bcol[spec[2]]
         info = {"env": cfg.env, "split": cfg.split, "reset_key": logs.key_to_list(arrays["reset_keys"][e]),
-                "dt": logs.DEFAULT_DT, "image_size": [cfg.image_size, cfg.image_size], "source": "data",
-                "policy": "expert" if bool(arrays["is_expert"][e]) else "play", "expert_noise": cfg.expert_noise,
+                "dt": logs.DEFAULT_DT, "image_size": [cfg.image_size, cfg.image_size], "camera": cfg.camera,
+                "source": "data", "policy": "expert" if bool(arrays["is_expert"][e]) else "play", "expert_noise": cfg.expert_noise,
                 "episode_index": int(g), "dataset": str(dataset_dir), "seed": cfg.seed}
         path = logs.episode_path(log_dir, source="data", env=cfg.env, split=cfg.split, index=int(g))
         scene_texts = texts["scene_instructions"][e]
@@ -942,6 +946,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--batch", type=int, default=64)
     g.add_argument("--steps", type=int, default=None, help="control steps per episode (default: the task's)")
     g.add_argument("--image-size", type=int, default=64)
+    g.add_argument("--camera", default="front", help="scene camera (envs.scene.CAMERAS); checkpoints trained on the "
+                                                     "dataset render the same camera when they plan")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--shard-episodes", type=int, default=256)
     g.add_argument("--log-fraction", type=float, default=0.0, help="share of episodes also logged as MCAP")
@@ -966,7 +972,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "generate":
             cfg = GenerateConfig(env=args.env, episodes=args.episodes, split=args.split, source=args.source,
                                  expert_noise=args.expert_noise, batch=args.batch, steps=args.steps,
-                                 image_size=args.image_size, seed=args.seed, shard_episodes=args.shard_episodes)
+                                 image_size=args.image_size, seed=args.seed, shard_episodes=args.shard_episodes,
+                                 camera=args.camera)
             m = generate(cfg, args.out, force=args.force, progress=not args.no_progress,
                          log_fraction=args.log_fraction, log_dir=args.log_dir,
                          command=["python", "-m", "jvf.data", *argv])

@@ -217,6 +217,7 @@ SCHEMAS: dict[str, dict] = {
                 "maxItems": 2,
                 "description": "camera frame [H, W], or null without a camera",
             },
+            "camera": {"type": "string", "description": "scene camera of the frames (envs.scene.CAMERAS); optional"},
             "jvf_version": {"type": ["string", "null"]},
             "git_rev": {"type": ["string", "null"], "description": "git describe --always --dirty, if available"},
             "source": {"type": "string", "description": "who wrote the log: plan / data / ..."},

@@ -17,6 +17,7 @@ by the env's predicate for the episode's sampled instruction.
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -40,7 +41,7 @@ class AgentError(ValueError):
 class MPCConfig:
     execute: int = 1  # actions of each planned chunk run before re-planning (V-JEPA 2-AC runs 1)
     image_size: int = 64
-    camera: str = "front"
+    camera: str | None = None  # None: the agent's camera (the one its encoder was trained on)
 
     def __post_init__(self):
         if self.execute < 1:
@@ -55,6 +56,7 @@ class Agent:
     models: planners.Models
     planner_cfg: Any
     name: str
+    camera: str = "front"  # the scene camera its training frames came from (envs.scene.CAMERAS)
 
     @property
     def H(self) -> int:
@@ -103,7 +105,26 @@ def load_agent(ckpt_dir: str | Path, planner: str = "select", *, K: int = 64, fl
     f_params, fcfg = pipeline.load_stage(ckpt_dir, "prior")
     models = planners.from_jvf(wm_params, wcfg, v_params, vcfg, f_params, fcfg, flow_steps=flow_steps)
     cfg = planner_config(planner, fcfg.H, K=K, objective=objective, **kw)
-    return Agent(enc.frozen(enc_params, ecfg), models, cfg, planner)
+    return Agent(enc.frozen(enc_params, ecfg), models, cfg, planner, camera=checkpoint_camera(ckpt_dir))
+
+
+def checkpoint_camera(ckpt_dir: str | Path) -> str:
+    """The camera of the dataset a ``jvf.pipeline`` checkpoint was trained on (its manifest's data_config); "front"
+    for checkpoints from before datasets named their camera."""
+    from envs import scene
+
+    path = Path(ckpt_dir) / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        return "front"
+    except (OSError, ValueError) as e:
+        raise AgentError(f"{str(path)!r} is unreadable: {e}") from None
+    cam = (manifest.get("data_config") or {}).get("camera", "front")
+    if cam not in scene.CAMERAS:
+        raise AgentError(f"{str(path)!r} names camera {cam!r}, which this scene lacks; cameras: "
+                         f"{', '.join(scene.CAMERAS)}")
+    return cam
 
 
 def instruction_text(spec, block_colors, bowl_colors, phrasing: int, split: str) -> str:
@@ -124,7 +145,11 @@ class Runner:
         from envs.render import RenderConfig, Renderer
 
         self.env, self.agent, self.cfg = env, agent, cfg
-        self.renderer = Renderer(env, RenderConfig(cfg.image_size, cfg.image_size, cfg.camera))
+        if cfg.camera is not None and cfg.camera != agent.camera:
+            raise AgentError(f"the runner renders camera {cfg.camera!r} but the agent's encoder was trained on "
+                             f"camera {agent.camera!r}")
+        self.camera = agent.camera
+        self.renderer = Renderer(env, RenderConfig(cfg.image_size, cfg.image_size, agent.camera))
         if agent.encoder.cfg.image_size != cfg.image_size:
             raise AgentError(f"the encoder takes {agent.encoder.cfg.image_size}px frames, the runner renders "
                              f"{cfg.image_size}px")
@@ -224,7 +249,7 @@ class Runner:
                 "bowl_colors": wcol, "records": records, "iteration_seconds": latencies,
                 "final_state_s": np.asarray(final.obs),
                 "reset_keys": np.asarray(jax.random.key_data(self.episode_keys(k_reset, episodes))),  # [E, 2]
-                "spec_override": specs is not None}
+                "spec_override": specs is not None, "camera": self.camera}
 
 
 def write_episode_logs(result: dict, out_dir: str | Path, *, env_name: str, split: str, planner: str,
@@ -246,7 +271,8 @@ def write_episode_logs(result: dict, out_dir: str | Path, *, env_name: str, spli
                                                                            split=split, index=start_index + e)
         info = {"env": env_name, "split": split, "reset_key": logs.key_to_list(result["reset_keys"][e]),
                 "dt": logs.DEFAULT_DT, "spec_override": bool(result.get("spec_override", False)),
-                "image_size": [image_size, image_size], "source": "plan", "planner": planner, "execute": execute,
+                "image_size": [image_size, image_size], "camera": result.get("camera", "front"), "source": "plan",
+                "planner": planner, "execute": execute,
                 "episode_index": start_index + e, "batch_episodes": E, "batch_index": e}
         with logs.EpisodeLogWriter(path, info=info, force=force) as w:
             w.write_instruction({"task": task, "spec": [int(x) for x in spec],

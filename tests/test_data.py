@@ -221,7 +221,8 @@ def test_refuses_a_different_config_unless_forced(tiny, tmp_path):
 def test_config_errors_name_the_field():
     for kw, field in [({"env": "nope"}, "env"), ({"split": "mars"}, "split"), ({"source": "dream"}, "source"),
                       ({"expert_noise": "loud"}, "expert_noise"), ({"batch": 0}, "batch"), ({"steps": 0}, "steps"),
-                      ({"image_size": 4}, "image_size"), ({"episodes": -1}, "episodes")]:
+                      ({"image_size": 4}, "image_size"), ({"episodes": -1}, "episodes"),
+                      ({"camera": "wrist"}, "camera='wrist' is unknown; cameras: front, near")]:
         with pytest.raises(DataError, match=field):
             GenerateConfig(**kw)
     with pytest.raises(DataError, match="log_dir"):

@@ -70,6 +70,7 @@ def test_planning_log_round_trip(result, tmp_path):
     r0, r1 = result["records"]
     np.testing.assert_allclose(ep.actions(), np.concatenate([r0["chunk"][0, :4], r1["chunk"][0, :2]]), rtol=1e-6)
     assert ep.info["reset_key"] == [int(x) for x in result["reset_keys"][0]]
+    assert ep.info["camera"] == result["camera"] == "front"
     assert bool(ep.success) == bool(result["success"][0])
     labels = ep.topic("/success")[-1].data["labels"]
     from envs.tasks import ALL_SPECS
@@ -81,6 +82,34 @@ def test_planning_log_round_trip(result, tmp_path):
     with pytest.raises(FileExistsError):  # never overwrites without force
         mpc.write_episode_logs(result, tmp_path, env_name="drawer", split="train", planner="select", execute=4,
                                image_size=16)
+
+
+def test_the_agent_renders_the_camera_its_checkpoint_was_trained_on(runner, tiny_run, tmp_path):
+    """The camera travels with the checkpoint (its manifest's data_config); a runner asked for another one refuses,
+    and a manifest naming a camera the scene lacks is a clear error."""
+    import json
+    import shutil
+
+    _, ckpt, _, _ = tiny_run
+    assert mpc.checkpoint_camera(ckpt) == "front" == runner.camera  # synthetic data predates named cameras
+    with pytest.raises(mpc.AgentError, match="renders camera 'near' but the agent's encoder was trained on camera "
+                                             "'front'"):
+        mpc.Runner(runner.env, runner.agent, mpc.MPCConfig(execute=4, image_size=16, camera="near"))
+    for cam, ok in (("near", True), ("wrist", False)):
+        d = tmp_path / cam
+        shutil.copytree(ckpt, d)
+        m = json.loads((d / "manifest.json").read_text())
+        m["data_config"] = dict(m.get("data_config") or {}, camera=cam)
+        (d / "manifest.json").write_text(json.dumps(m))
+        if ok:
+            assert mpc.checkpoint_camera(d) == "near" and mpc.load_agent(d, "select", K=4).camera == "near"
+        else:
+            with pytest.raises(mpc.AgentError, match="names camera 'wrist', which this scene lacks; cameras: front, "
+                                                     "near"):
+                mpc.checkpoint_camera(d)
+    (tmp_path / "near" / "manifest.json").write_text("{not json")
+    with pytest.raises(mpc.AgentError, match="unreadable"):
+        mpc.checkpoint_camera(tmp_path / "near")
 
 
 def test_fallback_and_nonfinite_scores_are_logged_without_nans(result, tmp_path):

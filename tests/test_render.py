@@ -87,3 +87,39 @@ def test_config_bounds():
         RenderConfig(height=4)
     with pytest.raises(ValueError, match="render width"):
         RenderConfig(width=300)
+
+
+def _project(m, d, cam: int, p, size: int):
+    """Pixel (row, col) of world point p in camera ``cam`` of MuJoCo C data ``d`` (pinhole, MuJoCo's axes)."""
+    R = d.cam_xmat[cam].reshape(3, 3)  # columns: camera x (right), y (up), z (backward) in world
+    q = R.T @ (np.asarray(p) - d.cam_xpos[cam])
+    t = np.tan(np.radians(m.cam_fovy[cam]) / 2)
+    u, v = q[0] / -q[2] / t, q[1] / -q[2] / t  # in [-1, 1] inside the frame
+    return int((1 - v) / 2 * size), int((u + 1) / 2 * size)
+
+
+@pytest.mark.parametrize("camera", list(scene.CAMERAS))
+def test_every_camera_sees_the_objects_where_mujoco_projects_them(env_factory, reset_step, camera):
+    """Oracle: MuJoCo C's camera pose and field of view. The pixel onto which MuJoCo projects each block's centre
+    shows that block in our render, and the camera frames every object the tasks need (blocks, bowls, handle)."""
+    import mujoco
+
+    env, s0, _ = reset_step
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(s0.pipeline_state.qpos)
+    d.mocap_pos[:] = np.asarray(s0.pipeline_state.mocap_pos)
+    mujoco.mj_forward(m, d)
+    cam = m.camera(camera).id
+    pos, tgt, fovy = scene.CAMERAS[camera]
+    np.testing.assert_allclose(d.cam_xpos[cam], pos, atol=1e-6)
+    look = d.cam_xmat[cam].reshape(3, 3)[:, 2] * -1.0
+    np.testing.assert_allclose(look, (np.subtract(tgt, pos)) / np.linalg.norm(np.subtract(tgt, pos)), atol=1e-4)
+    assert m.cam_fovy[cam] == pytest.approx(fovy)
+    seg = np.asarray(jax.jit(Renderer(env, RenderConfig(64, 64, camera)).segment)(s0))
+    for i in range(scene.NUM_BLOCKS):
+        gid = m.geom(f"block{i}").id
+        r, c = _project(m, d, cam, d.geom_xpos[gid], 64)
+        assert seg[r, c] == gid, (camera, f"block{i}", (r, c), int(seg[r, c]))
+    for name in ("block0", "block1", "block2", "bowl0", "bowl1", "handle"):
+        assert (seg == m.geom(name).id).sum() >= 3, (camera, name)
