@@ -126,11 +126,12 @@ def run_cli(args) -> int:
     try:
         kw = {"guidance": args.guidance} if args.planner == "guided" and args.guidance is not None else {}
         agent = mpc.load_agent(ckpt, args.planner, K=K, **kw)
-    except checkpoint.CheckpointError as e:
+    except (checkpoint.CheckpointError, mpc.AgentError) as e:
         raise PlanError(f"checkpoint problem in {ckpt}: {e}") from None
     if args.h > agent.H:
         raise PlanError(f"--h ({args.h}) cannot exceed the checkpoints' chunk horizon H={agent.H}")
     env = envs.make(args.env, args.split)
+    print(f"[jvf] camera {agent.camera!r} (the camera the checkpoints were trained on)", flush=True)
     runner = mpc.Runner(env, agent, mpc.MPCConfig(execute=args.h, image_size=agent.encoder.cfg.image_size))
     key = jax.random.key(args.seed)
     texts = specs = None
