@@ -212,11 +212,11 @@ def _pairs_xml() -> str:
 
 
 # name: (position, look-at target, vertical field of view in degrees). Both look across the table from the robot's
-# right (-y). "front" (the first camera, used by the shipped checkpoints) frames the whole table with the cabinet; a
-# block covers about 15 px of a 64x64 frame, and about 3 px once it is held, since the fingers then hide it.
-# "near" sits closer and a little toward the cabinet (+x), so that the fingers no longer line up with the view: a
-# block covers about 35 px, and the held block about 19 px, median over 299 success states of 8 pick episodes
-# (experiments/camera_visibility.py).
+# right (-y). "front" (the default, used by every shipped checkpoint) frames the whole table with the cabinet; a block
+# covers about 15 px of a 64x64 frame, and a held block a median 3 px, since the fingers hide it. "near" sits closer
+# and a little toward the cabinet (+x), so that the fingers do not line up with the view: about 35 px a block, a
+# median 13 px held (experiments/results/camera_visibility_pick.md). At 43 training episodes it did not help the
+# value tell the colours apart (experiments/results/camera_ab_pick_cpu.md).
 CAMERAS = {
     "front": ((0.50, -0.80, 0.62), (0.52, 0.02, 0.06), 50.0),
     "near": ((0.62, -0.58, 0.45), (0.45, 0.0, 0.08), 48.0),
