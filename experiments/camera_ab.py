@@ -22,13 +22,15 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from experiments.camera_visibility import visibility
 from experiments.common import provenance, write_json_and_markdown
 from experiments.value_objectives import _dirty_files, _fmt
 from jvf import data as data_mod
 from jvf import evaluate, pipeline
 
-PAIRED = ("env", "seed", "episodes", "source", "expert_noise", "split", "steps", "image_size")
+PAIRED = ("env", "seed", "episodes", "shard_episodes", "source", "expert_noise", "split", "steps", "image_size")
 
 
 class ABError(ValueError):
@@ -67,7 +69,16 @@ def open_paired(dirs: dict[str, str], env: str, what: str) -> dict[str, data_mod
         if differ:
             raise ABError(f"{what}: the datasets must hold the same episodes, but {cam}'s differs in "
                           f"{', '.join(differ)}")
+        if not np.array_equal(_reset_keys(ds), _reset_keys(first)):
+            raise ABError(f"{what}: the datasets must hold the same episodes, but {cam}'s episodes start from "
+                          f"other reset keys")
     return out
+
+
+def _reset_keys(ds: data_mod.Dataset) -> np.ndarray:
+    """-> [E] u64: each episode's reset key (two u32) as one number."""
+    k = np.concatenate([np.asarray(sh["reset_keys"]) for sh in ds.shards]).astype(np.uint64)  # [E, 2]
+    return (k[:, 0] << np.uint64(32)) | k[:, 1]
 
 
 def markdown(res: dict) -> str:
@@ -119,6 +130,10 @@ def main(argv=None) -> int:
             raise ABError(f"--train names cameras {sorted(train_dirs)} but --eval {sorted(eval_dirs)}")
         train_ds = open_paired(train_dirs, args.env, "--train")
         eval_ds = open_paired(eval_dirs, args.env, "--eval")
+        for cam in train_ds:
+            if np.isin(_reset_keys(eval_ds[cam]), _reset_keys(train_ds[cam])).any():
+                raise ABError(f"--eval {cam}: {eval_dirs[cam]!r} shares episodes with {train_dirs[cam]!r}; score on "
+                              f"fresh episodes (another --seed)")
         cfg = pipeline.get_config(args.config)
     except (ABError, pipeline.PipelineError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -129,9 +144,13 @@ def main(argv=None) -> int:
         out = Path(args.work) / cam / args.env
         print(f"[jvf] camera_ab: {cam}: training every stage into {out}", flush=True)
         t0 = time.perf_counter()
-        man = pipeline.run(args.env, train_dirs[cam], out, cfg, progress=not args.no_progress,
-                           text_table=args.text_table, command=" ".join(["python", "-m", "experiments.camera_ab",
-                                                                         *argv]))
+        try:
+            man = pipeline.run(args.env, train_dirs[cam], out, cfg, progress=not args.no_progress,
+                               text_table=args.text_table,
+                               command=" ".join(["python", "-m", "experiments.camera_ab", *argv]))
+        except pipeline.PipelineError as e:
+            print(f"error: {cam}: {e}", file=sys.stderr)
+            return 2
         seconds = sum(s["metrics"]["seconds"] for s in man["stages"].values())
         print(f"[jvf] camera_ab: {cam}: scoring on {eval_dirs[cam]} ({time.perf_counter() - t0:.0f} s so far)",
               flush=True)

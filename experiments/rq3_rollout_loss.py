@@ -42,6 +42,10 @@ def link_agent_dir(ckpt: Path, world_model_dir: Path, dst: Path) -> Path:
         if link.is_symlink():
             link.unlink()
         link.symlink_to(src.resolve(), target_is_directory=True)
+    src_manifest = pipeline._read_manifest(ckpt)  # the camera the encoder was trained on travels with the agent
+    checkpoint.atomic_write(str(dst / pipeline.MANIFEST), json.dumps(
+        {"copied_from": str(ckpt), "world_model_from": str(world_model_dir),
+         "data_config": src_manifest.get("data_config") or {"camera": "front"}}, indent=1).encode())
     return dst
 
 

@@ -62,7 +62,9 @@ def prepare(ckpt: Path, out: Path, source_manifest: dict) -> None:
     for stage in FROZEN:
         shutil.copytree(ckpt / stage, out / stage, ignore=shutil.ignore_patterns(pipeline.TRAIN_STATE))
     seed = {"copied_from": str(ckpt), "stages": {s: source_manifest["stages"][s] for s in FROZEN
-                                                  if s in source_manifest.get("stages", {})}}
+                                                  if s in source_manifest.get("stages", {})},
+            # the frozen encoder's camera: jvf.pipeline.run refuses data rendered with another one
+            "data_config": {"camera": (source_manifest.get("data_config") or {}).get("camera", "front")}}
     (out / pipeline.MANIFEST).write_text(json.dumps(seed, indent=1))
 
 

@@ -367,6 +367,10 @@ def evaluate(ckpt: str, data_dir: str, *, text_table: str | None = None, what=("
         raise ValueError(f"heldout_fraction must be in (0, 1), got {heldout_fraction}")
     ds = data_mod.Dataset(data_dir)
     man = pipeline._read_manifest(pipeline.Path(ckpt))
+    cam, trained_cam = ds.config.get("camera", "front"), (man.get("data_config") or {}).get("camera", "front")
+    if cam != trained_cam:
+        raise pipeline.PipelineError(f"{ckpt!r} was trained on frames of camera {trained_cam!r}, but {data_dir!r} "
+                                     f"is rendered with camera {cam!r}")
     frac = heldout_fraction if heldout_fraction is not None else \
         float(man.get("configs", {}).get("fields", {}).get("heldout_fraction", 0.1))
     train_eps, held_eps = pipeline.split_episodes(len(ds), frac)

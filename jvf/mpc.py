@@ -109,19 +109,24 @@ def load_agent(ckpt_dir: str | Path, planner: str = "select", *, K: int = 64, fl
 
 
 def checkpoint_camera(ckpt_dir: str | Path) -> str:
-    """The camera of the dataset a ``jvf.pipeline`` checkpoint was trained on (its manifest's data_config); "front"
-    for checkpoints from before datasets named their camera."""
+    """The camera of the dataset a ``jvf.pipeline`` checkpoint was trained on (its manifest's data_config). Datasets
+    from before cameras had names hold no camera key; they were rendered with "front"."""
     from envs import scene
 
     path = Path(ckpt_dir) / "manifest.json"
     try:
         manifest = json.loads(path.read_text())
     except FileNotFoundError:
-        return "front"
+        raise AgentError(f"{str(path)!r} is missing: the checkpoint does not say which camera it was trained "
+                         f"on") from None
     except (OSError, ValueError) as e:
         raise AgentError(f"{str(path)!r} is unreadable: {e}") from None
-    cam = (manifest.get("data_config") or {}).get("camera", "front")
-    if cam not in scene.CAMERAS:
+    data_config = manifest.get("data_config") if isinstance(manifest, dict) else None
+    if not isinstance(data_config, dict):
+        raise AgentError(f"{str(path)!r} has no data_config object: the checkpoint does not say which camera it "
+                         f"was trained on")
+    cam = data_config.get("camera", "front")
+    if not isinstance(cam, str) or cam not in scene.CAMERAS:
         raise AgentError(f"{str(path)!r} names camera {cam!r}, which this scene lacks; cameras: "
                          f"{', '.join(scene.CAMERAS)}")
     return cam

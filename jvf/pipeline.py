@@ -886,6 +886,10 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
     data_digest = dataset_digest(ds)
     if manifest.get("data_digest") not in (None, data_digest):
         raise PipelineError(f"{str(out)!r} was trained on a different dataset; choose another --out or delete it")
+    cam, trained_cam = ds.config.get("camera", "front"), (manifest.get("data_config") or {}).get("camera", None)
+    if trained_cam is not None and trained_cam != cam:  # e.g. a value stage on top of a copied encoder
+        raise PipelineError(f"the stages in {str(out)!r} were trained on frames of camera {trained_cam!r}, but "
+                            f"{str(data_dir)!r} is rendered with camera {cam!r}")
     differ = config_mismatch(manifest.get("configs"), cfg)
     if differ:
         raise PipelineError(f"{str(out)!r} holds checkpoints of config {manifest.get('config')!r} with other "

@@ -39,11 +39,34 @@ def test_camera_ab_checks_cameras_and_pairing(tmp_path):
         camera_ab.open_paired({"near": str(front)}, "pick", "--eval")
     with pytest.raises(camera_ab.ABError, match="is a 'pick' dataset, not 'drawer'"):
         camera_ab.open_paired({"front": str(front)}, "drawer", "--eval")
-    _set_config(near, seed=7)
-    with pytest.raises(camera_ab.ABError, match="the same episodes, but near's differs in seed"):
-        camera_ab.open_paired({"front": str(front), "near": str(near)}, "pick", "--train")
+    for kw, field in (({"shard_episodes": 1}, "shard_episodes"), ({"seed": 7}, "seed")):
+        _set_config(near, **kw)  # shard i's episodes draw their keys from fold_in(seed, i)
+        with pytest.raises(camera_ab.ABError, match=f"the same episodes, but near's differs in {field}"):
+            camera_ab.open_paired({"front": str(front), "near": str(near)}, "pick", "--train")
+        _set_config(near, seed=1, shard_episodes=2)
     with pytest.raises(camera_ab.ABError, match="camera=dataset_dir pairs"):
         camera_ab._pairs(["front"], "--train")
     assert camera_ab.main(["--env", "pick", "--train", f"front={front}", "--eval", f"near={near}", "--work",
                            str(tmp_path / "w"), "--out", str(tmp_path / "r.json")]) == 2
-    assert not (tmp_path / "r.json").exists()
+    # scoring on the training episodes themselves is refused
+    assert camera_ab.main(["--env", "pick", "--train", f"front={front}", "--eval", f"front={front}", "--work",
+                           str(tmp_path / "w"), "--out", str(tmp_path / "r.json")]) == 2
+    assert not (tmp_path / "r.json").exists() and not (tmp_path / "w").exists()
+
+
+def test_frames_of_another_camera_are_refused_by_evaluation_and_by_training_on_a_copied_encoder(tiny_run, tmp_path):
+    """A checkpoint trained on one camera's frames is never scored on, or extended with stages trained on, another
+    camera's frames (the encoder would see a view it never learnt)."""
+    from experiments.value_objectives import prepare
+    from jvf import evaluate, pipeline
+
+    _, ckpt, cfg, manifest = tiny_run
+    near = synthetic(tmp_path / "near", T=10, E=4, shards=2, hw=16, env="drawer")
+    _set_config(near, camera="near")
+    with pytest.raises(pipeline.PipelineError, match="trained on frames of camera 'front', but .* is rendered with "
+                                                     "camera 'near'"):
+        evaluate.evaluate(str(ckpt), str(near), what=("value",))
+    prepare(ckpt, tmp_path / "v", manifest)  # what experiments.color_augment / value_objectives do
+    with pytest.raises(pipeline.PipelineError, match="were trained on frames of camera 'front'"):
+        pipeline.run("drawer", near, tmp_path / "v", cfg, stages=("value",), progress=False)
+    assert not (tmp_path / "v" / "value").exists()

@@ -91,7 +91,7 @@ def test_the_agent_renders_the_camera_its_checkpoint_was_trained_on(runner, tiny
     import shutil
 
     _, ckpt, _, _ = tiny_run
-    assert mpc.checkpoint_camera(ckpt) == "front" == runner.camera  # synthetic data predates named cameras
+    assert mpc.checkpoint_camera(ckpt) == "front" == runner.camera == runner.renderer.cfg.camera
     with pytest.raises(mpc.AgentError, match="renders camera 'near' but the agent's encoder was trained on camera "
                                              "'front'"):
         mpc.Runner(runner.env, runner.agent, mpc.MPCConfig(execute=4, image_size=16, camera="near"))
@@ -102,13 +102,24 @@ def test_the_agent_renders_the_camera_its_checkpoint_was_trained_on(runner, tiny
         m["data_config"] = dict(m.get("data_config") or {}, camera=cam)
         (d / "manifest.json").write_text(json.dumps(m))
         if ok:
-            assert mpc.checkpoint_camera(d) == "near" and mpc.load_agent(d, "select", K=4).camera == "near"
+            agent = mpc.load_agent(d, "select", K=4)
+            assert mpc.checkpoint_camera(d) == "near" == agent.camera
+            assert mpc.Runner(runner.env, agent, mpc.MPCConfig(execute=4, image_size=16)).renderer.cfg.camera == "near"
         else:
             with pytest.raises(mpc.AgentError, match="names camera 'wrist', which this scene lacks; cameras: front, "
                                                      "near"):
                 mpc.checkpoint_camera(d)
-    (tmp_path / "near" / "manifest.json").write_text("{not json")
-    with pytest.raises(mpc.AgentError, match="unreadable"):
+    legacy = json.loads((ckpt / "manifest.json").read_text())
+    del legacy["data_config"]["camera"]  # datasets from before cameras had names: rendered with "front"
+    (tmp_path / "near" / "manifest.json").write_text(json.dumps(legacy))
+    assert mpc.checkpoint_camera(tmp_path / "near") == "front"
+    for text, match in (("{not json", "unreadable"), ("[1, 2]", "no data_config object"),
+                        (json.dumps(dict(legacy, data_config={"camera": ["near"]})), "names camera \\['near'\\]")):
+        (tmp_path / "near" / "manifest.json").write_text(text)
+        with pytest.raises(mpc.AgentError, match=match):
+            mpc.checkpoint_camera(tmp_path / "near")
+    (tmp_path / "near" / "manifest.json").unlink()
+    with pytest.raises(mpc.AgentError, match="missing"):
         mpc.checkpoint_camera(tmp_path / "near")
 
 
