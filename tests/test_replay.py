@@ -186,7 +186,8 @@ def test_broken_files_exit_2_without_traceback(episode, tmp_path, capsys):
     path, *_ = episode
     data = path.read_bytes()
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[: len(data) * 2 // 3])
+    # half the file: well inside the step messages (the schemas and the summary at the end take about a third)
+    cut.write_bytes(data[: len(data) // 2])
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     p = subprocess.run([sys.executable, "-m", "jvf.replay", str(cut), "--frame", "0"], capture_output=True, text=True,
                        env=env, cwd=tmp_path, timeout=120)
