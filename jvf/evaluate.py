@@ -205,9 +205,9 @@ def probe_metrics(enc_params, ecfg, train: dict, held: dict, *, n_train: int = 8
                   seed: int = 0) -> dict:
     """Ridge probes on the flattened frozen tokens, trained encoder against a random-init one. Targets: ee xyz,
     gripper, drawer opening; ``blocks_xyz_by_color``: the xyz of the block of each palette colour, fitted and
-    scored on the frames whose scene holds that colour (mean R^2 over colours with at least 2 training episodes;
-    per colour under ``..._per_color``); ``blocks_xyz_by_index``: block i's xyz, kept for comparison with older
-    results although the frame cannot identify it (see :func:`blocks_by_color`)."""
+    scored on the frames whose scene holds that colour (mean R^2 over colours seen in at least 2 training and 2
+    held-out episodes; per colour under ``..._per_color``); ``blocks_xyz_by_index``: block i's xyz, kept for
+    comparison with older results although the frame cannot identify it (see :func:`blocks_by_color`)."""
     from envs.splits import COLOR_NAMES  # lazily: importing envs loads MuJoCo
 
     def frames_targets(d, n, key):
@@ -221,9 +221,11 @@ def probe_metrics(enc_params, ecfg, train: dict, held: dict, *, n_train: int = 8
 
     k1, k2, k3 = jax.random.split(jax.random.key(seed), 3)
     fr_tr, y_tr, ep_tr, col_tr = frames_targets(train, n_train, k1)
-    fr_te, y_te, _, col_te = frames_targets(held, n_test, k2)
+    fr_te, y_te, ep_te, col_te = frames_targets(held, n_test, k2)
+    # a colour is scored only where both sides see it in at least 2 episodes (2 layouts): a block seen in one held-out
+    # episode barely moves, and R^2 over that near-zero variance says nothing
     colors = [c for c in col_tr if c in col_te and col_te[c][0].sum() >= 8
-              and len(np.unique(ep_tr[col_tr[c][0]])) >= 2]
+              and len(np.unique(ep_tr[col_tr[c][0]])) >= 2 and len(np.unique(ep_te[col_te[c][0]])) >= 2]
     rand_params = enc.init(k3, ecfg)
     out = {}
     for name, p in (("trained", enc_params), ("random", rand_params)):
@@ -367,10 +369,7 @@ def evaluate(ckpt: str, data_dir: str, *, text_table: str | None = None, what=("
         raise ValueError(f"heldout_fraction must be in (0, 1), got {heldout_fraction}")
     ds = data_mod.Dataset(data_dir)
     man = pipeline._read_manifest(pipeline.Path(ckpt))
-    cam, trained_cam = ds.config.get("camera", "front"), (man.get("data_config") or {}).get("camera", "front")
-    if cam != trained_cam:
-        raise pipeline.PipelineError(f"{ckpt!r} was trained on frames of camera {trained_cam!r}, but {data_dir!r} "
-                                     f"is rendered with camera {cam!r}")
+    pipeline.require_same_camera(man, ds, repr(str(ckpt)), data_dir)
     frac = heldout_fraction if heldout_fraction is not None else \
         float(man.get("configs", {}).get("fields", {}).get("heldout_fraction", 0.1))
     train_eps, held_eps = pipeline.split_episodes(len(ds), frac)

@@ -109,9 +109,9 @@ def load_agent(ckpt_dir: str | Path, planner: str = "select", *, K: int = 64, fl
 
 
 def checkpoint_camera(ckpt_dir: str | Path) -> str:
-    """The camera of the dataset a ``jvf.pipeline`` checkpoint was trained on (its manifest's data_config). Datasets
-    from before cameras had names hold no camera key; they were rendered with "front"."""
-    from envs import scene
+    """The camera of the dataset a ``jvf.pipeline`` checkpoint was trained on (``pipeline.trained_camera`` of its
+    manifest). A checkpoint whose manifest is missing or holds no data_config does not say; that is an error."""
+    from jvf import pipeline
 
     path = Path(ckpt_dir) / "manifest.json"
     try:
@@ -121,14 +121,13 @@ def checkpoint_camera(ckpt_dir: str | Path) -> str:
                          f"on") from None
     except (OSError, ValueError) as e:
         raise AgentError(f"{str(path)!r} is unreadable: {e}") from None
-    data_config = manifest.get("data_config") if isinstance(manifest, dict) else None
-    if not isinstance(data_config, dict):
+    try:
+        cam = pipeline.trained_camera(manifest, repr(str(path)))
+    except pipeline.PipelineError as e:
+        raise AgentError(str(e)) from None
+    if cam is None:
         raise AgentError(f"{str(path)!r} has no data_config object: the checkpoint does not say which camera it "
                          f"was trained on")
-    cam = data_config.get("camera", "front")
-    if not isinstance(cam, str) or cam not in scene.CAMERAS:
-        raise AgentError(f"{str(path)!r} names camera {cam!r}, which this scene lacks; cameras: "
-                         f"{', '.join(scene.CAMERAS)}")
     return cam
 
 

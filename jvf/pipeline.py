@@ -831,6 +831,33 @@ def _read_manifest(out: Path) -> dict:
     return {}
 
 
+def trained_camera(manifest: dict, where: str = "the checkpoint manifest") -> str | None:
+    """The scene camera of the frames a checkpoint's stages were trained on: its manifest's ``data_config.camera``.
+    None when the manifest has no data_config (no stage trained yet); "front" when the data_config has no camera key
+    (datasets from before cameras had names were rendered with it). A malformed entry raises PipelineError."""
+    from envs import scene
+
+    data_config = manifest.get("data_config") if isinstance(manifest, dict) else None
+    if data_config is None:
+        return None
+    if not isinstance(data_config, dict):
+        raise PipelineError(f"{where} has a data_config that is not an object: {data_config!r}")
+    cam = data_config.get("camera", "front")
+    if not isinstance(cam, str) or cam not in scene.CAMERAS:
+        raise PipelineError(f"{where} names camera {cam!r}, which this scene lacks; cameras: "
+                            f"{', '.join(scene.CAMERAS)}")
+    return cam
+
+
+def require_same_camera(manifest: dict, ds, what: str, data_dir) -> None:
+    """Refuse a dataset whose camera differs from the one the manifest's stages were trained on (frames meet a
+    trained encoder). A manifest with no data_config yet matches any dataset."""
+    cam, trained_cam = ds.config.get("camera", "front"), trained_camera(manifest, what)
+    if trained_cam is not None and trained_cam != cam:
+        raise PipelineError(f"{what}: trained on frames of camera {trained_cam!r}, but {str(data_dir)!r} is "
+                            f"rendered with camera {cam!r}")
+
+
 def config_mismatch(stored: dict | None, cfg: PipelineConfig) -> list[str]:
     """Top-level PipelineConfig fields where a manifest's stored ``configs`` differs from ``cfg`` ([] = same; a
     manifest without configs matches anything). A field in FIELDS_ADDED_LATER that the manifest lacks reads as the
@@ -886,10 +913,7 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
     data_digest = dataset_digest(ds)
     if manifest.get("data_digest") not in (None, data_digest):
         raise PipelineError(f"{str(out)!r} was trained on a different dataset; choose another --out or delete it")
-    cam, trained_cam = ds.config.get("camera", "front"), (manifest.get("data_config") or {}).get("camera", None)
-    if trained_cam is not None and trained_cam != cam:  # e.g. a value stage on top of a copied encoder
-        raise PipelineError(f"the stages in {str(out)!r} were trained on frames of camera {trained_cam!r}, but "
-                            f"{str(data_dir)!r} is rendered with camera {cam!r}")
+    require_same_camera(manifest, ds, f"the stages in {str(out)!r}", data_dir)  # e.g. a stage on a copied encoder
     differ = config_mismatch(manifest.get("configs"), cfg)
     if differ:
         raise PipelineError(f"{str(out)!r} holds checkpoints of config {manifest.get('config')!r} with other "

@@ -67,6 +67,6 @@ def test_frames_of_another_camera_are_refused_by_evaluation_and_by_training_on_a
                                                      "camera 'near'"):
         evaluate.evaluate(str(ckpt), str(near), what=("value",))
     prepare(ckpt, tmp_path / "v", manifest)  # what experiments.color_augment / value_objectives do
-    with pytest.raises(pipeline.PipelineError, match="were trained on frames of camera 'front'"):
+    with pytest.raises(pipeline.PipelineError, match="the stages in .*: trained on frames of camera 'front'"):
         pipeline.run("drawer", near, tmp_path / "v", cfg, stages=("value",), progress=False)
     assert not (tmp_path / "v" / "value").exists()
