@@ -1,8 +1,8 @@
 """Soak: consecutive MPC steps on one compiled Runner (tiny models, CPU): resident memory stays within 10% of its
 value after the first (warm-up) episode, the MPC step never recompiles, and every episode's log reads back whole.
 
-CI runs ``JVF_SOAK_STEPS`` MPC steps (default 16: 8 episodes; 110 s on 2 cores, mostly compilation); the acceptance run of
-2,000 steps is ``JVF_SOAK_STEPS=2000 pytest tests/reliability/test_soak.py`` or ``make soak`` (experiments/soak.py,
+CI runs ``JVF_SOAK_STEPS`` MPC steps (default 16: 8 episodes; 110 s on 2 cores, mostly compilation); the acceptance
+run of 2,000 steps is ``JVF_SOAK_STEPS=2000 pytest tests/reliability/test_soak.py`` or ``make soak`` (experiments/soak.py,
 which writes experiments/results/soak_cpu.json).
 """
 from __future__ import annotations
