@@ -39,11 +39,11 @@ def markdown(res: dict) -> str:
              f"frozen encoder and world model of `{res['ckpt']}` (trained on this dataset: "
              f"{res['same_data_as_ckpt']}); {res['train_episodes']} training and {res['heldout_episodes']} held-out "
              f"episodes (scored); {res['provenance']['device']} ({res['provenance']['backend']}).", "",
-             "| color_augment | AUC real | AUC imagined | own instruction first | misses: same task, other block | "
-             "progress rho | success states | train s |", "|---|---|---|---|---|---|---|---|"]
+             "| value trunk | color_augment | AUC real | AUC imagined | own instruction first | misses: same task, other block | "
+             "progress rho | success states | train s |", "|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         m = r["metrics"]
-        lines.append(f"| {r['color_augment']} | {_fmt(m.get('auc_real'))} | {_fmt(m.get('auc_imagined'))} | "
+        lines.append(f"| {r.get('trunk', 'attention')} | {r['color_augment']} | {_fmt(m.get('auc_real'))} | {_fmt(m.get('auc_imagined'))} | "
                      f"{_fmt(m.get('own_ranks_first'))} | {_fmt(m.get('not_first_same_task_other_object'))} | "
                      f"{_fmt(m.get('progress_spearman_mean'))} | {m.get('success_states')} | "
                      f"{r['train_seconds']:.0f} |")
@@ -61,6 +61,9 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default=None, help="where the per-variant checkpoint dirs go "
                                                  "(default runs/color_augment/<data dir name>)")
     ap.add_argument("--augment", default="0,0.5", help="comma-separated color_augment shares, e.g. 0,0.5")
+    ap.add_argument("--trunk", default="attention",
+                    help="comma-separated value trunks (jvf.value.ValueConfig.trunk), each trained with every share, "
+                         "e.g. attention,film_max")
     ap.add_argument("--value-steps", type=int, default=None, help="default: the checkpoint config's")
     ap.add_argument("--value-objective", default=None, help="default: the checkpoint config's")
     ap.add_argument("--heldout-fraction", type=float, default=None, help="default: the checkpoint config's")
@@ -106,6 +109,11 @@ def main(argv=None) -> int:
             if not 0.0 < args.heldout_fraction < 1.0:
                 raise pipeline.PipelineError(f"--heldout-fraction must be in (0, 1), got {args.heldout_fraction}")
             base = dataclasses.replace(base, heldout_fraction=args.heldout_fraction)
+        trunks = [t for t in args.trunk.split(",") if t]
+        for t in trunks:
+            pipeline.with_value_trunk(base, t)
+        if not trunks:
+            raise pipeline.PipelineError("--trunk names no trunk")
     except pipeline.PipelineError as e:
         return fail(str(e))
     digest = pipeline.dataset_digest(ds)
@@ -122,17 +130,17 @@ def main(argv=None) -> int:
     command = "python -m experiments.color_augment " + " ".join(argv)
 
     runs = []
-    for p in shares:
-        out = work / f"aug_{p:g}"
+    for trunk, p in ((t, p) for t in trunks for p in shares):
+        out = work / (f"aug_{p:g}" if trunk == "attention" else f"aug_{p:g}_{trunk}")
         prepare(ckpt, out, src)
-        cfg = dataclasses.replace(base, color_augment=p)
-        print(f"[jvf] value stage with color_augment={p:g} -> {out}", flush=True)
+        cfg = dataclasses.replace(pipeline.with_value_trunk(base, trunk), color_augment=p)
+        print(f"[jvf] value stage with trunk {trunk}, color_augment={p:g} -> {out}", flush=True)
         try:
             man = pipeline.run(src["env"], data_dir, out, cfg, stages=["value"], text_table=args.text_table,
                                progress=not args.no_progress, command=command)
         except (pipeline.PipelineError, checkpoint.CheckpointError) as e:
             return fail(str(e))
-        runs.append((p, out, man["stages"]["value"]))
+        runs.append((trunk, p, cfg.value, out, man["stages"]["value"]))
 
     train_eps, held_eps = pipeline.split_episodes(len(ds), base.heldout_fraction)
     from jvf.language import embedder
@@ -143,11 +151,11 @@ def main(argv=None) -> int:
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
     wm_params, wcfg = pipeline.load_stage(ckpt, "world_model")
     rows = []
-    for p, out, st in runs:
-        v_params, vcfg = pipeline.load_stage(out, "value", base.value)
-        print(f"[jvf] evaluating color_augment={p:g} on {len(held_eps)} held-out episodes", flush=True)
+    for trunk, p, expected, out, st in runs:
+        v_params, vcfg = pipeline.load_stage(out, "value", expected)
+        print(f"[jvf] evaluating trunk {trunk}, color_augment={p:g} on {len(held_eps)} held-out episodes", flush=True)
         m = evaluate.value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held, H=vcfg.horizon, seed=0)
-        rows.append({"color_augment": p, "metrics": m, "train_seconds": st["metrics"]["seconds"],
+        rows.append({"trunk": trunk, "color_augment": p, "metrics": m, "train_seconds": st["metrics"]["seconds"],
                      "train_steps": st["metrics"]["steps_done"], "train_final_metrics": st["metrics"],
                      "train_git_revision": st["git_revision"], "train_command": st["command"],
                      "checkpoint_dir": str(out)})

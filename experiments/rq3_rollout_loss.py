@@ -49,6 +49,22 @@ def link_agent_dir(ckpt: Path, world_model_dir: Path, dst: Path) -> Path:
     return dst
 
 
+def train_world_model_arm(cfg: pipeline.PipelineConfig, ds, train_eps, embed, enc_params, out_dir: Path):
+    """Train the world model of ``cfg`` on episodes ``train_eps`` of ``ds`` over the frozen encoder, with the key
+    derivation of ``jvf.pipeline.run``, into ``out_dir`` (resumable: a finished checkpoint there is loaded, an
+    interrupted run continues). -> (params, info {"source", the training metrics})."""
+    if checkpoint.latest_step(str(out_dir)) is None:
+        data = pipeline.load_device_data(ds, train_eps, embed)
+        key = jax.random.fold_in(jax.random.key(cfg.seed), pipeline.STAGES.index("world_model"))
+        resume = pipeline.Resume(out_dir / pipeline.TRAIN_STATE, 200)
+        params, metrics, _ = pipeline.train_world_model(cfg, data, enc_params, key, progress=False, resume=resume)
+        checkpoint.save(str(out_dir), metrics["steps_done"], jax.device_get(params), cfg.wm, metrics=metrics)
+        resume.clear()
+        del data
+    params, _, meta = checkpoint.load(str(out_dir), cfg_cls=type(cfg.wm), expected_cfg=cfg.wm)
+    return jax.tree_util.tree_map(jax.numpy.asarray, params), {"source": str(out_dir), **(meta.get("metrics") or {})}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.rq3_rollout_loss", description=__doc__.split("\n")[0])
     ap.add_argument("--ckpt", required=True, help="a jvf.pipeline output dir with encoder and world_model stages")
@@ -83,19 +99,8 @@ def main(argv=None) -> int:
     other_cfg = dataclasses.replace(cfg, wm=dataclasses.replace(cfg.wm, rollout_loss=not cfg.wm.rollout_loss,
                                                                 teacher_forcing=True))
     other_dir = Path(args.work) / _arm_name(other_cfg.wm.rollout_loss) / "world_model"
-    if checkpoint.latest_step(str(other_dir)) is None:
-        data = pipeline.load_device_data(ds, train_eps, embed)
-        key = jax.random.fold_in(jax.random.key(cfg.seed), pipeline.STAGES.index("world_model"))
-        resume = pipeline.Resume(other_dir / pipeline.TRAIN_STATE, 200)
-        params, metrics, _ = pipeline.train_world_model(other_cfg, data, enc_params, key, progress=False,
-                                                        resume=resume)
-        checkpoint.save(str(other_dir), metrics["steps_done"], jax.device_get(params), other_cfg.wm, metrics=metrics)
-        resume.clear()
-        del data
-    params, _, meta = checkpoint.load(str(other_dir), cfg_cls=type(other_cfg.wm), expected_cfg=other_cfg.wm)
-    params = jax.tree_util.tree_map(jax.numpy.asarray, params)
-    arms[_arm_name(other_cfg.wm.rollout_loss)] = (params, other_cfg.wm, {"source": str(other_dir),
-                                                                         **(meta.get("metrics") or {})})
+    params, info = train_world_model_arm(other_cfg, ds, train_eps, embed, enc_params, other_dir)
+    arms[_arm_name(other_cfg.wm.rollout_loss)] = (params, other_cfg.wm, info)
 
     agent_dir = link_agent_dir(ckpt, other_dir, Path(args.work) / f"ckpt_{_arm_name(other_cfg.wm.rollout_loss)}"
                                / man["env"])

@@ -71,10 +71,25 @@ def config_to_json(cfg) -> dict:
     return {"type": type(cfg).__name__, "fields": {f.name: enc(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}}
 
 
+def complete_config_json(data, cfg_cls):
+    """A serialised config of ``cfg_cls`` with the fields its class attribute ``FIELDS_ADDED_LATER`` ({name: the
+    value it implies}) filled in where absent, recursing into nested dataclass fields: checkpoints and manifests
+    written before such a field existed stay readable. Anything that is not a serialised config is returned as is."""
+    if not (isinstance(data, dict) and isinstance(data.get("fields"), dict)):
+        return data
+    hints = typing.get_type_hints(cfg_cls)
+    fields = {**getattr(cfg_cls, "FIELDS_ADDED_LATER", {}), **data["fields"]}
+    for name, v in fields.items():
+        if dataclasses.is_dataclass(hints.get(name)):
+            fields[name] = complete_config_json(v, hints[name])
+    return {**data, "fields": fields}
+
+
 def config_from_json(data: dict, cfg_cls, where: str = "config"):
     """Inverse of ``config_to_json`` for class ``cfg_cls``; raises CheckpointError naming a mismatched field."""
     if not isinstance(data, dict) or "type" not in data or "fields" not in data:
         raise CheckpointError(f"{where}: not a serialised config")
+    data = complete_config_json(data, cfg_cls)
     if data["type"] != cfg_cls.__name__:
         raise CheckpointError(f"{where}: config type is {data['type']!r}, expected {cfg_cls.__name__!r}")
     hints = typing.get_type_hints(cfg_cls)

@@ -196,6 +196,14 @@ CONFIGS["small_p8"] = _derive(
     window=CONFIGS["small"].window)
 
 
+def with_value_trunk(cfg: PipelineConfig, trunk: str) -> PipelineConfig:
+    """``cfg`` with the value ensemble's trunk replaced (``jvf.value.ValueConfig.trunk``)."""
+    try:
+        return dataclasses.replace(cfg, value=dataclasses.replace(cfg.value, trunk=trunk))
+    except ValueError as e:
+        raise PipelineError(str(e)) from None
+
+
 def get_config(name: str, **overrides) -> PipelineConfig:
     if name not in CONFIGS:
         raise PipelineError(f"unknown config {name!r}; choose one of {', '.join(CONFIGS)}")
@@ -867,7 +875,7 @@ def config_mismatch(stored: dict | None, cfg: PipelineConfig) -> list[str]:
     now = checkpoint.config_to_json(cfg)
     if not isinstance(stored, dict) or stored.get("type") != now["type"]:
         return ["type"]
-    fields = stored.get("fields", {})
+    fields = checkpoint.complete_config_json(stored, PipelineConfig).get("fields", {})
     old = {**FIELDS_ADDED_LATER, **fields}
     if "td_cql_margin" not in fields and old["value_objective"] == "td":
         old["td_cql_margin"] = None  # td stages trained before the margin existed used the unbounded CQL penalty
@@ -985,6 +993,12 @@ def main(argv=None) -> int:
     ap.add_argument("--color-augment", type=float, default=None,
                     help="value stage: share of episodes shown with permuted block colours at each step (needs a "
                          "dataset with block masks; default: the config's)")
+    ap.add_argument("--wm-residual", action="store_true",
+                    help="world model predicts z_t + a zero-initialised projection (copy-last at init; "
+                         "experiments.wm_residual)")
+    ap.add_argument("--value-trunk", default=None, choices=value_mod._TRUNKS,
+                    help="value trunk: instruction-queried attention pooling, or per-token FiLM with max pooling "
+                         "(default: the config's, attention)")
     ap.add_argument("--budget", default="",
                     help="per-stage training-time caps in s, compilation excluded, e.g. encoder=40,world_model=90")
     ap.add_argument("--ckpt-every", type=int, default=500, help="mid-stage checkpoint period (steps)")
@@ -1000,6 +1014,10 @@ def main(argv=None) -> int:
             cfg = dataclasses.replace(cfg, value_objective=args.value_objective)
         if args.color_augment is not None:
             cfg = dataclasses.replace(cfg, color_augment=args.color_augment)
+        if args.value_trunk is not None:
+            cfg = with_value_trunk(cfg, args.value_trunk)
+        if args.wm_residual:
+            cfg = dataclasses.replace(cfg, wm=dataclasses.replace(cfg.wm, residual=True))
         stages = [s for s in args.stages.split(",") if s]
         try:
             budgets = {k: float(v) for k, v in (item.split("=") for item in args.budget.split(",") if item)}

@@ -12,10 +12,15 @@ Only this module reads language. Its inputs:
 Architecture of one ensemble member::
 
     tokens  = LN(dense(LN0(z)) + pos)                                  # [N, W]
+    # trunk "attention" (default):
     queries = learned [Q, W] + dense(LN(c)).reshape(Q, W)              # instruction-conditioned queries
     pooled  = queries + attention(LN(queries), context=tokens)         # jvf.nn.attention, cross-attention pooling
     pooled  = pooled + mlp(LN(pooled))                                 # [Q, W]
     feat    = LN(concat(pooled.flatten(), dense(LN(c))))               # [(Q + 1) W]   the shared trunk
+    # trunk "film_max": every token modulated by the instruction, the same MLP on each, max- and mean-pooled
+    h       = tokens * (1 + gamma(c)) + beta(c)                        # [N, W]   FiLM, (gamma, beta) = dense(LN(c))
+    h       = h + mlp(LN(h))                                           # [N, W]
+    feat    = LN(concat(max_n h, mean_n h, dense(LN(c))))              # [3 W]
     V = value_head(feat); r = reward_head(feat)                        # scalars
     Q = q_head(concat(feat, dense(s), dense(u_i) for i in 1..H))       # scalar
 
@@ -69,6 +74,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from typing import Callable
 
 import jax
@@ -81,6 +87,7 @@ Array = jax.Array
 Params = dict
 
 _TD_SPACES = ("prob", "logit")
+_TRUNKS = ("attention", "film_max")
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -90,6 +97,9 @@ _TD_SPACES = ("prob", "logit")
 class ValueConfig:
     """Static, hashable configuration of the value ensemble and its objectives."""
 
+    # Fields added after checkpoints existed, with the value a checkpoint without them implies (jvf.checkpoint).
+    FIELDS_ADDED_LATER: typing.ClassVar[dict] = {"trunk": "attention"}
+
     # Inputs.
     num_tokens: int = 64  # N latent patch tokens
     token_dim: int = 256  # D latent width
@@ -98,6 +108,7 @@ class ValueConfig:
     action_dim: int = 7  # m
     horizon: int = 8  # H, chunk length seen by Q
     # Trunk / heads.
+    trunk: str = "attention"  # "attention" (instruction-queried pooling) or "film_max" (per-token FiLM, max-pooled)
     width: int = 128  # W
     heads: int = 4  # attention heads in the pooling layer
     num_queries: int = 4  # Q learned query tokens
@@ -129,6 +140,8 @@ class ValueConfig:
             raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
         if not 1 <= self.td_horizon <= self.horizon:
             raise ValueError(f"td_horizon must be in [1, horizon={self.horizon}], got {self.td_horizon}")
+        if self.trunk not in _TRUNKS:
+            raise ValueError(f"trunk must be one of {_TRUNKS}, got {self.trunk!r}")
         if self.td_space not in _TD_SPACES:
             raise ValueError(f"td_space must be one of {_TD_SPACES}, got {self.td_space!r}")
         if not 0.0 < self.gamma <= 1.0:
@@ -138,8 +151,8 @@ class ValueConfig:
 
     @property
     def feature_dim(self) -> int:
-        """Width of the trunk feature vector: (num_queries + 1) * width."""
-        return (self.num_queries + 1) * self.width
+        """Width of the trunk feature vector: (num_queries + 1) * width, or 3 * width for the film_max trunk."""
+        return 3 * self.width if self.trunk == "film_max" else (self.num_queries + 1) * self.width
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -149,14 +162,15 @@ def _weight_shapes(cfg: ValueConfig) -> dict[str, tuple[int, int]]:
     """Every dense weight of one member, by name: (d_in, d_out)."""
     W, F, hid = cfg.width, cfg.feature_dim, cfg.head_hidden
     q_in = F + W + cfg.horizon * cfg.action_embed
+    if cfg.trunk == "film_max":
+        text, pool = {"film": (cfg.text_dim, 2 * W)}, {}
+    else:  # (this order fixes the attention trunk's init draw; keep it)
+        text, pool = {"text_q": (cfg.text_dim, cfg.num_queries * W)}, {f"pool.{k}": (W, W) for k in "qkvo"}
     return {
         "tok": (cfg.token_dim, W),
-        "text_q": (cfg.text_dim, cfg.num_queries * W),
+        **text,
         "text_c": (cfg.text_dim, W),
-        "pool.q": (W, W),
-        "pool.k": (W, W),
-        "pool.v": (W, W),
-        "pool.o": (W, W),
+        **pool,
         "pool_mlp.0": (W, 2 * W),
         "pool_mlp.1": (2 * W, W),
         "value.0": (F, hid),
@@ -172,7 +186,7 @@ def _weight_shapes(cfg: ValueConfig) -> dict[str, tuple[int, int]]:
 
 
 # Output-layer scales (fan-in std is scale / sqrt(d_in), as in jvf.nn.init_dense); 1.0 for the rest.
-_WEIGHT_SCALES = {"pool.o": 0.5, "pool_mlp.1": 0.5, "value.1": 0.1, "reward.1": 0.1, "q.2": 0.1}
+_WEIGHT_SCALES = {"pool.o": 0.5, "pool_mlp.1": 0.5, "film": 0.5, "value.1": 0.1, "reward.1": 0.1, "q.2": 0.1}
 
 
 def init_member(key: Array, cfg: ValueConfig) -> Params:
@@ -186,7 +200,8 @@ def init_member(key: Array, cfg: ValueConfig) -> Params:
     shapes = _weight_shapes(cfg)
     sizes = [a * b for a, b in shapes.values()]
     n_w = sum(sizes)
-    n_pos, n_q = cfg.num_tokens * W, cfg.num_queries * W
+    n_pos = cfg.num_tokens * W
+    n_q = 0 if cfg.trunk == "film_max" else cfg.num_queries * W
     flat = jax.random.truncated_normal(key, -2.0, 2.0, (n_w + n_pos + n_q,), jnp.float32)
     w, offset = {}, 0
     for (name, (d_in, d_out)), size in zip(shapes.items(), sizes):
@@ -194,21 +209,22 @@ def init_member(key: Array, cfg: ValueConfig) -> Params:
         w[name] = {"w": std * flat[offset : offset + size].reshape(d_in, d_out), "b": jnp.zeros((d_out,), jnp.float32)}
         offset += size
     pos = 0.02 * flat[n_w : n_w + n_pos].reshape(cfg.num_tokens, W)
-    queries = 0.02 * flat[n_w + n_pos :].reshape(cfg.num_queries, W)
 
     def mlp_layers(prefix, n):
         return {"layers": [w[f"{prefix}.{i}"] for i in range(n)]}
 
+    if cfg.trunk == "film_max":
+        trunk = {"film": w["film"]}
+    else:
+        trunk = {"text_q": w["text_q"], "queries": 0.02 * flat[n_w + n_pos :].reshape(cfg.num_queries, W),
+                 "ln_q": nn.init_layer_norm(W), "pool": {k: w[f"pool.{k}"] for k in "qkvo"}}
     return {
         "tok": w["tok"],
         "pos": pos,
         "ln_tok": nn.init_layer_norm(W),
         "ln_text": nn.init_layer_norm(cfg.text_dim),
-        "text_q": w["text_q"],
         "text_c": w["text_c"],
-        "queries": queries,
-        "ln_q": nn.init_layer_norm(W),
-        "pool": {k: w[f"pool.{k}"] for k in "qkvo"},
+        **trunk,
         "ln_mlp": nn.init_layer_norm(W),
         "pool_mlp": mlp_layers("pool_mlp", 2),
         "ln_feat": nn.init_layer_norm(cfg.feature_dim),
@@ -235,6 +251,15 @@ def features(p: Params, cfg: ValueConfig, z: Array, c: Array) -> Array:
     tokens = nn.dense(p["tok"], nn.layer_norm(None, z)) + p["pos"]  # [N, W]
     tokens = nn.layer_norm(p["ln_tok"], tokens)
     c_n = nn.layer_norm(p["ln_text"], c)  # [text_dim], unit-norm c -> unit-variance entries
+    if cfg.trunk == "film_max":
+        # Every token is modulated by the instruction and transformed by the same MLP, then max-pooled: the
+        # evidence for "this instruction is fulfilled" must be found in some token (a local patch), with weights
+        # shared across positions, instead of in a pooled summary of the whole scene.
+        gb = nn.dense(p["film"], c_n)  # [2W]
+        h = tokens * (1.0 + gb[:W]) + gb[W:]  # [N, W]
+        h = h + nn.mlp(p["pool_mlp"], nn.layer_norm(p["ln_mlp"], h))  # [N, W]
+        feat = jnp.concatenate([h.max(axis=0), h.mean(axis=0), nn.dense(p["text_c"], c_n)])  # [3W]
+        return nn.layer_norm(p["ln_feat"], feat)
     q = p["queries"] + nn.dense(p["text_q"], c_n).reshape(cfg.num_queries, W)  # [Q, W]
     q = q + nn.attention(p["pool"], nn.layer_norm(p["ln_q"], q), num_heads=cfg.heads, context=tokens)
     q = q + nn.mlp(p["pool_mlp"], nn.layer_norm(p["ln_mlp"], q))  # [Q, W]

@@ -13,6 +13,9 @@ and ``app/vjepa_droid/train.py``; the code here is written from scratch):
 - Output: the predictor's hidden states at the patch positions of step t go through a layer norm and a linear
   projection back to the encoder dim D; that is the prediction of z_{t+1}. With ``normalize_output`` the prediction
   is passed through an affine-free layer norm, matching normalised targets (the reference's ``normalize_reps``).
+  With ``residual`` (not in the reference; off by default) the projection is added to the step's own input latent,
+  z_hat_{t+1} = LN(z_t + proj(LN(h_t))), and starts at zero: the untrained predictor is the copy-last baseline and
+  training learns the change of the latent.
 - Loss (both terms switchable for the RQ3 ablation): L1 teacher forcing over all T steps, plus an L1 rollout loss
   that starts from the true z_0 and feeds its own predictions back for k steps (conditioning on the data's states
   and actions, as the reference's training does). The reference's rollout term begins with the teacher-forced
@@ -32,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +48,9 @@ COND_TOKENS = 2  # action, state
 
 @dataclasses.dataclass(frozen=True)
 class WorldModelConfig:
+    # Fields added after checkpoints existed, with the value a checkpoint without them implies (jvf.checkpoint).
+    FIELDS_ADDED_LATER: typing.ClassVar[dict] = {"residual": False}
+
     grid: tuple[int, int] = (8, 8)  # patch grid of the encoder (rows, cols); N = rows * cols
     embed_dim: int = 128  # D, the encoder's token dim
     width: int = 192  # predictor width
@@ -58,6 +65,7 @@ class WorldModelConfig:
     rollout_steps: int = 2  # k; capped at the batch's T
     normalize_output: bool = True  # affine-free layer norm on predictions (targets are layer-normed)
     state_head: bool = False  # learned correction to s_{t+1} = s_t + a_t
+    residual: bool = False  # predict z_{t+1} as z_t + a zero-initialised projection (copy-last at init)
     state_loss_weight: float = 1.0
     rope_base: float = 10_000.0
 
@@ -95,6 +103,8 @@ def init(key: Array, cfg: WorldModelConfig) -> nn.Params:
         "norm": nn.init_layer_norm(cfg.width),
         "proj": nn.init_dense(k_proj, cfg.width, cfg.embed_dim),
     }
+    if cfg.residual:
+        params["proj"] = jax.tree_util.tree_map(jnp.zeros_like, params["proj"])
     if cfg.state_head:
         params["state_head"] = {
             "w": jnp.zeros((cfg.width, cfg.state_dim), jnp.float32),
@@ -134,9 +144,12 @@ def block_causal_mask(cfg: WorldModelConfig, num_steps: int) -> Array:
     return step[:, None] >= step[None, :]
 
 
-def _head_z(params, cfg: WorldModelConfig, h: Array) -> Array:
-    """Hidden states at patch positions h [..., N, W] -> predicted next latents [..., N, D]."""
+def _head_z(params, cfg: WorldModelConfig, h: Array, z_cur: Array) -> Array:
+    """Hidden states at patch positions h [..., N, W] and the step's input latents z_cur [..., N, D] -> predicted
+    next latents [..., N, D]."""
     out = nn.dense(params["proj"], nn.layer_norm(params["norm"], h))
+    if cfg.residual:
+        out = z_cur.astype(out.dtype) + out
     if cfg.normalize_output:
         out = nn.layer_norm(None, out)
     return out
@@ -174,7 +187,7 @@ def predict_full(params, cfg: WorldModelConfig, z_hist: Array, s_hist: Array, a_
     for bp in params["blocks"]:
         x = nn.block(bp, x, num_heads=cfg.heads, mask=mask, rope=rope)
     h = x.reshape(T, L, cfg.width)
-    z_next = _head_z(params, cfg, h[:, COND_TOKENS:])  # [T, N, D]
+    z_next = _head_z(params, cfg, h[:, COND_TOKENS:], z_hist)  # [T, N, D]
     s_next = jax.vmap(lambda s, a, hs: _next_state(params, cfg, s, a, hs))(s_hist, a_hist, h[:, 1])  # [T, S]
     return z_next, s_next
 
@@ -241,7 +254,7 @@ def rollout_with_states(params, cfg: WorldModelConfig, z_t: Array, s_t: Array, u
         for bp, (kc, vc) in zip(params["blocks"], caches):
             x, kc, vc = _cached_block(bp, cfg, x, kc, vc, i * L, key_ok, cos, sin)
             new_caches.append((kc, vc))
-        z_next = _head_z(params, cfg, x[COND_TOKENS:]).astype(dt)  # [N, D]
+        z_next = _head_z(params, cfg, x[COND_TOKENS:], z_cur).astype(dt)  # [N, D]
         s_next = _next_state(params, cfg, s_in, a_i, x[1])  # [S]
         return (z_next, s_next, new_caches), (z_next, s_next)
 

@@ -259,3 +259,24 @@ def test_opt_state_round_trip_against_template(tmp_path):
 def test_module_uses_no_pickle():
     src = open(ck.__file__).read()
     assert "pickle" not in src.replace("pickle-free", "") and "allow_pickle" not in src
+
+
+def test_config_fields_added_later_read_as_their_implied_value():
+    """A ValueConfig stored before its ``trunk`` field existed loads as the trunk it was trained with (attention),
+    alone or nested in a pipeline config; a missing field that is not declared as added later is still refused."""
+    from jvf import pipeline
+    from jvf import value as V
+
+    stored = ck.config_to_json(V.ValueConfig(width=32, heads=2))
+    del stored["fields"]["trunk"]
+    assert ck.config_from_json(stored, V.ValueConfig) == V.ValueConfig(width=32, heads=2)
+    cfg = pipeline.get_config("tiny")
+    nested = ck.config_to_json(cfg)
+    del nested["fields"]["value"]["fields"]["trunk"]
+    assert pipeline.config_mismatch(nested, cfg) == []
+    assert pipeline.config_mismatch(nested, pipeline.with_value_trunk(cfg, "film_max")) == ["value"]
+    with pytest.raises(pipeline.PipelineError, match="trunk must be one of"):
+        pipeline.with_value_trunk(cfg, "bogus")
+    del stored["fields"]["width"]
+    with pytest.raises(ck.CheckpointError, match="width"):
+        ck.config_from_json(stored, V.ValueConfig)

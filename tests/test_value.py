@@ -213,6 +213,29 @@ def test_config_validation_and_hashable():
             dataclasses.replace(CFG, **bad)
 
 
+def test_unknown_trunk_is_refused():
+    with pytest.raises(ValueError, match="trunk must be one of"):
+        dataclasses.replace(CFG, trunk="bogus")
+
+
+def test_film_max_trunk_shapes_and_token_order_invariance():
+    """The film_max trunk: feature width 3W, no attention-pooling weights, and (with the positional embedding zeroed)
+    the same value for any order of the tokens -- every token goes through the same weights and is max/mean pooled."""
+    cfg = dataclasses.replace(CFG, trunk="film_max")
+    p = V.init(jax.random.key(0), cfg)
+    assert cfg.feature_dim == 3 * cfg.width and "pool" not in p and "queries" not in p
+    assert p["film"]["w"].shape == (E, cfg.text_dim, 2 * cfg.width)
+    assert p["value"]["layers"][0]["w"].shape == (E, cfg.feature_dim, cfg.head_hidden)
+    p0 = {**p, "pos": jnp.zeros_like(p["pos"])}
+    perm = np.random.default_rng(3).permutation(N)
+    v, v_perm = V.value(p0, cfg, X["z"][0], X["c"][0]), V.value(p0, cfg, X["z"][0][perm], X["c"][0])
+    assert v.shape == (E,) and np.std(np.asarray(v)) > 0
+    np.testing.assert_allclose(v_perm, v, rtol=1e-5, atol=1e-6)
+    # ... and it does read the instruction and the tokens.
+    assert not np.allclose(V.value(p0, cfg, X["z"][0], X["c"][1]), v, atol=1e-4)
+    assert not np.allclose(V.value(p0, cfg, X["z"][1], X["c"][0]), v, atol=1e-4)
+
+
 def test_init_is_a_stacked_ensemble_of_distinct_members(params):
     leaves = jax.tree_util.tree_leaves(params)
     assert leaves and all(x.shape[0] == E for x in leaves)
@@ -395,7 +418,9 @@ def _synthetic(rng, n, instr, codes):
     return {"z": z, "c": instr[i], "y": (i == j).astype(np.float32)}, j
 
 
-def test_bce_learns_instruction_conditioned_success():
+@pytest.mark.parametrize("trunk", ["attention", "film_max"])
+def test_bce_learns_instruction_conditioned_success(trunk):
+    cfg = dataclasses.replace(CFG, trunk=trunk)
     rng = np.random.default_rng(0)
     instr = rng.normal(size=(4, CFG.text_dim)).astype(np.float32)
     instr /= np.linalg.norm(instr, axis=1, keepdims=True)  # unit "MiniLM" vectors
@@ -410,15 +435,15 @@ def test_bce_learns_instruction_conditioned_success():
     def fit_and_score(key, train, z_test, c_test):
         def step(carry, b):
             p, o = carry
-            loss, g = jax.value_and_grad(V.bce_loss)(p, CFG, b)
+            loss, g = jax.value_and_grad(V.bce_loss)(p, cfg, b)
             up, o = opt.update(g, o, p)
             return (optax.apply_updates(p, up), o), loss
 
-        p = V.init(key, CFG)
+        p = V.init(key, cfg)
         (p, _), losses = jax.lax.scan(step, (p, opt.init(p)), train)
-        score = jax.vmap(lambda z, c: V.score(p, CFG, z, c))
+        score = jax.vmap(lambda z, c: V.score(p, cfg, z, c))
         pair_scores = score(z_test, c_test)  # [n]
-        all_scores = jax.vmap(lambda z: jax.vmap(lambda c: V.score(p, CFG, z, c))(instr))(z_test)  # [n, 4]
+        all_scores = jax.vmap(lambda z: jax.vmap(lambda c: V.score(p, cfg, z, c))(instr))(z_test)  # [n, 4]
         return losses, pair_scores, all_scores
 
     losses, sc, all_sc = map(np.asarray, fit_and_score(jax.random.key(42), train, test["z"], test["c"]))

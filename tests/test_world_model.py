@@ -233,3 +233,26 @@ def test_rollout_runs_in_bf16(params, rollout_jit, seq):
     ref = rollout_jit(params, CFG, z[0], s[0], u)[0]
     err = np.abs(np.asarray(out, np.float32) - np.asarray(ref))
     assert err.mean() < 0.05, err.mean()
+
+
+def test_residual_predictor_starts_as_copy_last_and_matches_its_rollout(predict_jit, rollout_jit, seq):
+    """``residual``: the output projection starts at zero, so the untrained predictor is exactly the copy-last
+    baseline (up to the output layer norm); with a non-zero projection the KV-cached rollout still equals iterated
+    teacher-forced prediction, and the prediction is z_t + the projection (checked against the non-residual head)."""
+    cfg = dataclasses.replace(CFG, residual=True)
+    z, s, u = seq
+    z = np.asarray(jax.vmap(lambda x: nn.layer_norm(None, x))(z))  # latents are layer-normed, as the encoder's
+    p = init_jit(jax.random.key(0), cfg)
+    np.testing.assert_array_equal(np.asarray(p["proj"]["w"]), 0.0)
+    z_tf, _ = predict_jit(p, cfg, z, s, u)
+    np.testing.assert_allclose(np.asarray(z_tf), z, atol=1e-4)  # z_hat_{t+1} = z_t
+    z_hat, _ = rollout_jit(p, cfg, z[0], s[0], u)
+    np.testing.assert_allclose(np.asarray(z_hat), np.broadcast_to(z[0], z_hat.shape), atol=1e-4)
+    p = dict(p, proj={"w": 0.3 * _rand(9, CFG.width, CFG.embed_dim), "b": 0.1 * _rand(10, CFG.embed_dim)})
+    z_tf, _ = map(np.asarray, predict_jit(p, cfg, z, s, u))
+    assert np.abs(z_tf - z).max() > 0.1
+    plain = dataclasses.replace(cfg, residual=False, normalize_output=False)
+    delta = np.asarray(predict_jit(p, plain, z, s, u)[0])  # the same hidden states through the bare projection
+    np.testing.assert_allclose(z_tf, np.asarray(jax.vmap(lambda x: nn.layer_norm(None, x))(z + delta)), atol=1e-4)
+    z_ref, _ = _iterated_predict(predict_jit, p, cfg, z[0], s[0], u)
+    np.testing.assert_allclose(np.asarray(rollout_jit(p, cfg, z[0], s[0], u)[0]), np.asarray(z_ref), atol=2e-5)

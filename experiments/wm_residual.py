@@ -1,0 +1,136 @@
+"""Issue 4: does a residual output head let the world model beat the copy-last baseline?
+
+    python -m experiments.wm_residual --ckpt checkpoints/pick --data data/pick_cpu --work /tmp/jvf-wm-residual \
+        --out experiments/results/wm_residual_pick_cpu.json [--eval-data OTHER_DATASET]
+
+The V-JEPA 2-AC predictor maps its hidden states straight to the next latent. Consecutive latents 0.1 s apart differ
+little, so copying the last latent is a strong baseline, and on the small CPU configs the direct head stays above it
+at one step (L1 ratio > 1). ``WorldModelConfig.residual`` instead predicts z_{t+1} = LN(z_t + proj(h_t)) with the
+projection starting at zero: the untrained predictor *is* copy-last, and training learns the change.
+
+Both arms share the checkpoint's frozen encoder, training episodes, config, seed, steps and batch; they differ only in
+``residual``. The direct arm is the checkpoint's own world model (trained by ``jvf.pipeline``); the residual arm is
+trained here with the key derivation of ``jvf.pipeline.run`` into ``--work``/residual/world_model, and
+``--work``/ckpt_residual/<env> links it with the checkpoint's encoder, prior and value for
+``experiments.closed_loop``. Both are scored by ``jvf.evaluate.world_model_metrics`` (the same 256 windows) against
+copy-last, on the checkpoint's held-out episodes or on every episode of ``--eval-data`` (fresh scenes). Writes the
+JSON and a markdown table beside it.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from experiments.common import provenance, write_json_and_markdown
+from experiments.rq3_rollout_loss import link_agent_dir, train_world_model_arm
+from jvf import data as data_mod
+from jvf import evaluate, pipeline
+
+HORIZONS = tuple(range(1, 11))
+
+
+def markdown(res: dict) -> str:
+    where = "held-out episodes" if res["eval_data"] == res["data"] else f"all episodes of `{res['eval_data']}`"
+    lines = [f"# World model with a direct vs a residual output head, scored on {where}", "",
+             f"`{res['provenance']['command']}`", "",
+             f"Git revision {res['provenance']['git_revision']}; config `{res['config']}`, {res['wm_steps']} steps, "
+             f"batch {res['wm_batch']}, rollout loss over {res['rollout_steps']} steps, on the frozen encoder of "
+             f"`{res['ckpt']}`; {res['train_episodes']} training and {res['eval_episodes']} scored episodes; "
+             f"{res['provenance']['device']} ({res['provenance']['backend']}).", "",
+             "Latent L1 of the prediction / L1 of copying the last latent (below 1 beats copy-last).", "",
+             "| output head | " + " | ".join(f"h={h}" for h in HORIZONS) + " | final train loss | train s |",
+             "|---|" + "---|" * (len(HORIZONS) + 2)]
+    for name, r in res["arms"].items():
+        wmr, tr = r["world_model"], r["train"]
+        ratios = " | ".join(f"{wmr[f'h{h}']['ratio']:.3f}" if f"h{h}" in wmr else "n/a" for h in HORIZONS)
+        lines.append(f"| {name} | {ratios} | {tr.get('loss', float('nan')):.4f} | {tr.get('seconds', float('nan')):.0f} |")
+    lines += ["", "Copy-last L1: " + ", ".join(f"h={h} {res['arms']['direct']['world_model'][f'h{h}']['copy_last_l1']:.4f}"
+                                              for h in HORIZONS if f"h{h}" in res["arms"]["direct"]["world_model"])]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.wm_residual", description=__doc__.split("\n")[0])
+    ap.add_argument("--ckpt", required=True, help="a jvf.pipeline output dir with encoder and world_model stages")
+    ap.add_argument("--data", required=True, help="the dataset the checkpoint was trained on")
+    ap.add_argument("--eval-data", default=None, help="score on every episode of this other dataset of the same env")
+    ap.add_argument("--work", required=True, help="where the residual arm's checkpoint is written")
+    ap.add_argument("--text-table", default=None)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+
+    def fail(msg: str) -> int:
+        print(f"error: {msg}", flush=True)
+        return 2
+
+    ckpt = Path(args.ckpt)
+    man = pipeline._read_manifest(ckpt)
+    if not man or not pipeline.stage_done(ckpt, "world_model"):
+        return fail(f"{ckpt} has no manifest or no finished world_model stage")
+    cfg = pipeline.get_config(man["config"])
+    differ = pipeline.config_mismatch(man.get("configs"), cfg)
+    if differ:
+        return fail(f"config {man['config']!r} changed since {ckpt} was trained ({', '.join(differ)})")
+    if cfg.wm.residual:
+        return fail(f"{ckpt}'s world model is already residual")
+    try:
+        ds = data_mod.Dataset(args.data)
+        eval_ds = data_mod.Dataset(args.eval_data) if args.eval_data else ds
+    except data_mod.DataError as e:
+        return fail(f"dataset: {e}")
+    digest = pipeline.dataset_digest(ds)
+    if man.get("data_digest") != digest:
+        return fail(f"{args.data} is not the dataset {ckpt} was trained on")
+    if eval_ds is not ds and (pipeline.dataset_digest(eval_ds) == digest or eval_ds.config["env"] != man["env"]):
+        return fail("--eval-data must be another dataset of the checkpoint's env")
+    try:
+        pipeline.require_same_camera(man, eval_ds, str(ckpt), args.eval_data or args.data)
+    except pipeline.PipelineError as e:
+        return fail(str(e))
+    from jvf.language import embedder
+
+    embed = embedder(args.text_table)
+    train_eps, held_eps = pipeline.split_episodes(len(ds), cfg.heldout_fraction)
+    if eval_ds is not ds:
+        held_eps = np.arange(len(eval_ds))
+    enc_params, ecfg = pipeline.load_stage(ckpt, "encoder", cfg.encoder)
+
+    res_cfg = dataclasses.replace(cfg, wm=dataclasses.replace(cfg.wm, residual=True))
+    res_dir = Path(args.work) / "residual" / "world_model"
+    print(f"[jvf] training the residual world model ({cfg.wm_train.steps} steps) -> {res_dir}", flush=True)
+    res_params, res_info = train_world_model_arm(res_cfg, ds, train_eps, embed, enc_params, res_dir)
+    agent = link_agent_dir(ckpt, res_dir, Path(args.work) / "ckpt_residual" / man["env"])
+    print(f"[jvf] closed loop with it: python -m experiments.closed_loop --ckpt {agent} ...", flush=True)
+    direct, _ = pipeline.load_stage(ckpt, "world_model", cfg.wm)
+    arms = {"direct": (direct, cfg.wm, {"source": str(ckpt / "world_model"),
+                                        **man["stages"]["world_model"]["metrics"]}),
+            "residual": (res_params, res_cfg.wm, res_info)}
+
+    held = pipeline.load_device_data(eval_ds, held_eps, embed)
+    results = {}
+    for name, (p, wcfg, info) in arms.items():
+        print(f"[jvf] scoring the {name} world model on {len(held_eps)} episodes", flush=True)
+        t0 = time.time()
+        results[name] = {"world_model": evaluate.world_model_metrics(p, wcfg, enc_params, ecfg, held,
+                                                                      horizons=HORIZONS, seed=0),
+                         "train": info, "eval_seconds": time.time() - t0}
+    command = "python -m experiments.wm_residual " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
+    res = {"provenance": dict(provenance(), command=command), "ckpt": str(ckpt), "env": man["env"],
+           "data": args.data, "data_digest": digest, "eval_data": args.eval_data or args.data,
+           "config": cfg.name, "wm_steps": cfg.wm_train.steps, "wm_batch": cfg.wm_train.batch,
+           "rollout_steps": cfg.wm.rollout_steps, "train_episodes": int(len(train_eps)),
+           "eval_episodes": int(len(held_eps)), "residual_agent_dir": str(agent), "arms": results}
+    write_json_and_markdown(args.out, res, markdown(res))
+    print(markdown(res))
+    return 0
+
+
+if __name__ == "__main__":
+    import jvf
+
+    jvf.enable_compilation_cache()
+    raise SystemExit(main())
