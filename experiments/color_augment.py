@@ -7,8 +7,9 @@ tell the wrong-colour distractors from the episode's own instruction?
 For each share p of ``--augment`` the value stage is trained from scratch into ``--work``/aug_<p>/ by
 ``jvf.pipeline.run`` (``stages=["value"]``) with the checkpoint's config, seed, objective, steps and batch and
 ``color_augment = p``, on top of the checkpoint's frozen encoder and world model (copied there, never retrained). p = 0
-is the baseline: the same training without augmentation. ``--data`` must hold block masks (datasets generated since
-``block_seg`` exists); it need not be the checkpoint's training data (the encoder and world model are then scored on
+is the baseline: the same training without augmentation. ``--trunk attention,film_max`` trains every share with
+each value trunk (``jvf.value.ValueConfig.trunk``; work dirs aug_<p>_<trunk>, and aug_<p> for the default
+attention). ``--data`` must hold block masks (datasets generated since ``block_seg`` exists); it need not be the checkpoint's training data (the encoder and world model are then scored on
 scenes they never saw, which the JSON records). Every variant trains on the same first episodes of ``--data`` and is
 scored by ``jvf.evaluate.value_metrics`` on its last ``--heldout-fraction`` (never trained on by any variant), or
 with ``--eval-data`` on every episode of another dataset (fresh scenes):
@@ -39,11 +40,12 @@ def markdown(res: dict) -> str:
              f"frozen encoder and world model of `{res['ckpt']}` (trained on this dataset: "
              f"{res['same_data_as_ckpt']}); {res['train_episodes']} training and {res['heldout_episodes']} held-out "
              f"episodes (scored); {res['provenance']['device']} ({res['provenance']['backend']}).", "",
-             "| value trunk | color_augment | AUC real | AUC imagined | own instruction first | misses: same task, other block | "
-             "progress rho | success states | train s |", "|---|---|---|---|---|---|---|---|---|"]
+             "| value trunk | color_augment | shift px | paraphrase | AUC real | AUC imagined | own instruction first | misses: same task, other block | "
+             "progress rho | success states | train s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         m = r["metrics"]
-        lines.append(f"| {r.get('trunk', 'attention')} | {r['color_augment']} | {_fmt(m.get('auc_real'))} | {_fmt(m.get('auc_imagined'))} | "
+        lines.append(f"| {r.get('trunk', 'attention')} | {r['color_augment']} | {r.get('shift_augment', 0)} | "
+                     f"{r.get('paraphrase_augment', 0)} | {_fmt(m.get('auc_real'))} | {_fmt(m.get('auc_imagined'))} | "
                      f"{_fmt(m.get('own_ranks_first'))} | {_fmt(m.get('not_first_same_task_other_object'))} | "
                      f"{_fmt(m.get('progress_spearman_mean'))} | {m.get('success_states')} | "
                      f"{r['train_seconds']:.0f} |")
@@ -64,6 +66,10 @@ def main(argv=None) -> int:
     ap.add_argument("--trunk", default="attention",
                     help="comma-separated value trunks (jvf.value.ValueConfig.trunk), each trained with every share, "
                          "e.g. attention,film_max")
+    ap.add_argument("--shift-augment", type=int, default=0,
+                    help="every variant also translates frames by up to this many pixels (PipelineConfig.shift_augment)")
+    ap.add_argument("--paraphrase-augment", type=float, default=0.0,
+                    help="every variant also re-phrases this share of the texts (PipelineConfig.paraphrase_augment)")
     ap.add_argument("--value-steps", type=int, default=None, help="default: the checkpoint config's")
     ap.add_argument("--value-objective", default=None, help="default: the checkpoint config's")
     ap.add_argument("--heldout-fraction", type=float, default=None, help="default: the checkpoint config's")
@@ -109,6 +115,8 @@ def main(argv=None) -> int:
             if not 0.0 < args.heldout_fraction < 1.0:
                 raise pipeline.PipelineError(f"--heldout-fraction must be in (0, 1), got {args.heldout_fraction}")
             base = dataclasses.replace(base, heldout_fraction=args.heldout_fraction)
+        base = dataclasses.replace(base, shift_augment=args.shift_augment,
+                                   paraphrase_augment=args.paraphrase_augment)
         trunks = [t for t in args.trunk.split(",") if t]
         for t in trunks:
             pipeline.with_value_trunk(base, t)
@@ -131,7 +139,9 @@ def main(argv=None) -> int:
 
     runs = []
     for trunk, p in ((t, p) for t in trunks for p in shares):
-        out = work / (f"aug_{p:g}" if trunk == "attention" else f"aug_{p:g}_{trunk}")
+        out = work / (f"aug_{p:g}" + ("" if trunk == "attention" else f"_{trunk}")
+                      + (f"_shift{base.shift_augment}" if base.shift_augment else "")
+                      + (f"_para{base.paraphrase_augment:g}" if base.paraphrase_augment else ""))
         prepare(ckpt, out, src)
         cfg = dataclasses.replace(pipeline.with_value_trunk(base, trunk), color_augment=p)
         print(f"[jvf] value stage with trunk {trunk}, color_augment={p:g} -> {out}", flush=True)
@@ -155,7 +165,8 @@ def main(argv=None) -> int:
         v_params, vcfg = pipeline.load_stage(out, "value", expected)
         print(f"[jvf] evaluating trunk {trunk}, color_augment={p:g} on {len(held_eps)} held-out episodes", flush=True)
         m = evaluate.value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held, H=vcfg.horizon, seed=0)
-        rows.append({"trunk": trunk, "color_augment": p, "metrics": m, "train_seconds": st["metrics"]["seconds"],
+        rows.append({"trunk": trunk, "color_augment": p, "shift_augment": base.shift_augment,
+                     "paraphrase_augment": base.paraphrase_augment, "metrics": m, "train_seconds": st["metrics"]["seconds"],
                      "train_steps": st["metrics"]["steps_done"], "train_final_metrics": st["metrics"],
                      "train_git_revision": st["git_revision"], "train_command": st["command"],
                      "checkpoint_dir": str(out)})

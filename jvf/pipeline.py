@@ -25,6 +25,10 @@ skipped, so a killed run resumes at the first unfinished stage):
                shown with its three block colours permuted. Frames are repainted through the dataset's block masks
                (``envs.render.recolor_blocks``), each scene instruction's text is swapped for the one that names the
                new colours, and the labels stay: same geometry, other colour words succeed.
+               ``--paraphrase-augment p`` (``PipelineConfig.paraphrase_augment``): at every step a share p of the
+               scene-instruction texts is swapped for the same instruction in a random train phrasing.
+               ``--shift-augment s`` (``PipelineConfig.shift_augment``): each episode's frames are translated by a
+               random (dy, dx) of up to s pixels at every step.
 
 The whole dataset lives on the accelerator (uint8 frames), batches are drawn inside the jitted step, and the frozen
 encoder runs inside the step, so a training step never waits on the host. Episodes are split by index: the last
@@ -67,7 +71,8 @@ VALUE_OBJECTIVES = ("bce_rank", "bce_contrast", "bce", "rank", "td")
 # existed implies: what the code did then (value_objective), or the default of a field that only an objective added
 # with it reads (td_cql_margin, contrast_weight). The manifest's config check reads a missing field as this value.
 FIELDS_ADDED_LATER = {"value_objective": "bce_rank", "td_cql_margin": 1.0, "contrast_weight": 1.0,
-                      "color_augment": 0.0}
+                      "color_augment": 0.0, "paraphrase_augment": 0.0,
+                      "shift_augment": 0}
 
 
 class Paused(Exception):
@@ -121,6 +126,13 @@ class PipelineConfig:
     # repainted through the dataset's block masks, the scene's instruction texts permuted to match, labels kept).
     # Same geometry, other colours, other succeeding instruction: what the value needs to ground colour words.
     color_augment: float = 0.0
+    # Value stage only: the share of the scene-instruction texts re-phrased, at each step, with a random train
+    # phrasing of the same instruction (labels kept). Each dataset episode phrases each instruction once, so without
+    # it the wording of the 16 texts is fixed per scene and can stand in for the colour words.
+    paraphrase_augment: float = 0.0
+    # Value stage only: every episode's frames translated by a random (dy, dx) of up to this many pixels at each step
+    # (edges replicated; ``shift_augmented``), so that blocks appear at positions no training layout had.
+    shift_augment: int = 0
     heldout_fraction: float = 0.1
     seed: int = 0
 
@@ -130,6 +142,10 @@ class PipelineConfig:
                                 f"{', '.join(VALUE_OBJECTIVES)}")
         if not 0.0 <= self.color_augment <= 1.0:
             raise PipelineError(f"color_augment must be in [0, 1], got {self.color_augment!r}")
+        if not isinstance(self.shift_augment, int) or self.shift_augment < 0:
+            raise PipelineError(f"shift_augment must be a whole number of pixels >= 0, got {self.shift_augment!r}")
+        if not 0.0 <= self.paraphrase_augment <= 1.0:
+            raise PipelineError(f"paraphrase_augment must be in [0, 1], got {self.paraphrase_augment!r}")
 
     @property
     def encoder(self) -> enc.EncoderConfig:
@@ -218,9 +234,11 @@ def get_config(name: str, **overrides) -> PipelineConfig:
 # The dataset on the device, and in-jit samplers
 # --------------------------------------------------------------------------------------------------------------------
 def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]], np.ndarray], *,
-                     block_seg: bool = False) -> dict:
+                     block_seg: bool = False, phrasings: bool = False) -> dict:
     """Copy the chosen episodes of a ``jvf.data.Dataset`` to the default device (with ``block_seg``, also the
-    frames' block masks "block_seg" [E, T+1, h, w] u8, which colour augmentation needs).
+    frames' block masks "block_seg" [E, T+1, h, w] u8, which colour augmentation needs; with ``phrasings``, also
+    "text_spec" [E, 16, 3] i32 and "text_table" [4, C, C, P, 384] f32, which paraphrase augmentation needs: see
+    ``phrasing_table``).
 
     -> {"images" [E, T+1, h, w, 3] u8, "states" [E, T+1, 7], "actions" [E, T, 7], "success" [E, T+1, 16] bool,
         "objects" [E, T+1, 10], "valid" [E] i32, "first_success" [E] i32, "instruction" [E] i32,
@@ -235,12 +253,13 @@ def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]],
         fields += ("block_seg",)
     rows = {k: [] for k in fields}
     texts: list[list[str]] = []
-    instruction, block_colors = [], []
+    instruction, block_colors, bowl_colors = [], [], []
     for g in episodes:
         ep = ds.episode(int(g))
         for k in rows:
             rows[k].append(np.asarray(ep[k]))
         block_colors.append(np.asarray(ep["block_colors"]))
+        bowl_colors.append(np.asarray(ep["bowl_colors"]))
         texts.append(list(ep["scene_instructions"]))
         instruction.append(int(ep["instruction"]))
     flat = [t for row in texts for t in row]
@@ -254,7 +273,55 @@ def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]],
                instruction=jnp.asarray(np.asarray(instruction), jnp.int32),
                block_colors=jnp.asarray(np.stack(block_colors), jnp.int32),
                text=jnp.asarray(text))
+    if phrasings:
+        out.update(text_spec=jnp.asarray(text_specs(np.stack(block_colors), np.stack(bowl_colors))),
+                   text_table=jnp.asarray(phrasing_table(text_embed)))
     return out
+
+
+def text_specs(block_colors: np.ndarray, bowl_colors: np.ndarray) -> np.ndarray:
+    """Scene colours block_colors [E, 3], bowl_colors [E, 2] -> [E, 16, 3] i32: for every row of ALL_SPECS (the
+    scene instructions) its (task id, a colour, b colour), the arguments ``envs.language.render_text`` takes
+    (a colour of the moved block, b colour of the target bowl or block; 0 where the task has none)."""
+    from envs.tasks import ALL_SPECS, TASK_IDS
+
+    task, a, b = (ALL_SPECS[:, i] for i in range(3))
+    a_col = np.where(task == TASK_IDS["drawer"], 0, block_colors[:, a])  # [E, 16]
+    is_place = task == TASK_IDS["place"]
+    bowl_b = bowl_colors[:, np.where(is_place, b, 0)]  # (b indexes a bowl only in place rows)
+    b_col = np.where(is_place, bowl_b, np.where(task == TASK_IDS["stack"], block_colors[:, b], 0))
+    return np.stack([np.broadcast_to(task, a_col.shape), a_col, b_col], axis=-1).astype(np.int32)
+
+
+def phrasing_table(text_embed: Callable[[list[str]], np.ndarray]) -> np.ndarray:
+    """[4, C, C, P, 384] f32: the embedding of ``envs.language.render_text(task, a, b, phrasing=k)`` for every task
+    (TASK_IDS order), colour pair (envs.splits.COLOR_NAMES) and *train* phrasing k < P (the most any task has;
+    render_text takes k modulo a task's count). Held-out paraphrases are never in it."""
+    from envs import language as env_lang
+    from envs.splits import COLOR_NAMES
+    from envs.tasks import TASK_NAMES
+
+    C = len(COLOR_NAMES)
+    P = max(len(env_lang.phrasings(t, "train")) for t in TASK_NAMES)
+    texts = [env_lang.render_text(t, a, b, phrasing=k) for t in TASK_NAMES for a in range(C) for b in range(C)
+             for k in range(P)]
+    uniq = list(dict.fromkeys(texts))
+    table = dict(zip(uniq, np.asarray(text_embed(uniq), np.float32)))
+    return np.stack([table[t] for t in texts]).reshape(len(TASK_NAMES), C, C, P, -1)
+
+
+def paraphrase_augmented(data: dict, key: Array, prob: float) -> dict:
+    """This step's view of the device data: each (episode, scene instruction) text is, with probability ``prob``,
+    replaced by the same instruction in a random train phrasing (``load_device_data(..., phrasings=True)``). Specs,
+    colours and success labels are unchanged; only the wording moves, so wording cannot stand in for the colour."""
+    if "text_table" not in data:
+        raise PipelineError("paraphrase augmentation needs the phrasing table: load_device_data(..., phrasings=True)")
+    spec, table = data["text_spec"], data["text_table"]  # [E, 16, 3], [4, C, C, P, 384]
+    k_on, k_ph = jax.random.split(key)
+    on = jax.random.uniform(k_on, spec.shape[:2]) < prob  # [E, 16]
+    ph = jax.random.randint(k_ph, spec.shape[:2], 0, table.shape[3])  # [E, 16]
+    new = table[spec[..., 0], spec[..., 1], spec[..., 2], ph]  # [E, 16, 384]
+    return dict(data, text=jnp.where(on[..., None], new, data["text"]))
 
 
 def dataset_digest(ds) -> str:
@@ -338,9 +405,37 @@ def color_augmented(data: dict, key: Array, prob: float) -> dict:
     return dict(data, text=text, color_perm=perm)
 
 
+def shift_augmented(data: dict, key: Array, max_shift: int) -> dict:
+    """This step's view of the device data: every episode's frames are translated by its own random (dy, dx), each
+    uniform in [-max_shift, max_shift] pixels, edges replicated (DrQ-style; the same shift for all frames of the
+    episode, so windows, ranking pairs and imagined rollouts stay consistent). -> data with "shift" [E, 2] i32,
+    which ``frames_at`` applies. Blocks then appear where no training layout put them."""
+    E = data["valid"].shape[0]
+    return dict(data, shift=jax.random.randint(key, (E, 2), -max_shift, max_shift + 1).astype(jnp.int32))
+
+
+def _shift_frame(frame: Array, dy: Array, dx: Array) -> Array:
+    """frame [h, w, C] -> the same frame moved down dy and right dx pixels, edge pixels replicated."""
+    h, w = frame.shape[:2]
+    rows = jnp.clip(jnp.arange(h) - dy, 0, h - 1)
+    cols = jnp.clip(jnp.arange(w) - dx, 0, w - 1)
+    return frame[rows][:, cols]
+
+
 def frames_at(data: dict, ep: Array, t: Array) -> Array:
     """Frames of (ep, t) (any equal shapes) -> [..., h, w, 3] u8, repainted by the episode's colour permutation when
-    ``color_augmented`` made this view (a frame whose episode drew the identity is returned as recorded)."""
+    ``color_augmented`` made this view (a frame whose episode drew the identity is returned as recorded), then
+    translated by the episode's shift when ``shift_augmented`` made it."""
+    frames = _recolored_frames(data, ep, t)
+    if "shift" not in data:
+        return frames
+    n = len(frames.shape) - 3
+    flat = frames.reshape((-1,) + frames.shape[n:])
+    sh = data["shift"][ep].reshape(-1, 2)  # [M, 2]
+    return jax.vmap(_shift_frame)(flat, sh[:, 0], sh[:, 1]).reshape(frames.shape)
+
+
+def _recolored_frames(data: dict, ep: Array, t: Array) -> Array:
     frames = data["images"][ep, t]
     if "color_perm" not in data:
         return frames
@@ -602,9 +697,15 @@ def value_loss_fn(cfg: PipelineConfig):
 
     def loss_fn(params, batch, key):
         data, enc_params, wm_params = batch["data"], batch["enc"], batch.get("wm")
+        if cfg.paraphrase_augment > 0:  # before the colour permutation, which moves whole text rows
+            key, k_par = jax.random.split(key)
+            data = paraphrase_augmented(data, k_par, cfg.paraphrase_augment)
         if cfg.color_augment > 0:
             key, k_aug = jax.random.split(key)
             data = color_augmented(data, k_aug, cfg.color_augment)
+        if cfg.shift_augment > 0:
+            key, k_sh = jax.random.split(key)
+            data = shift_augmented(data, k_sh, cfg.shift_augment)
         if objective in ("bce_rank", "bce_contrast", "bce"):
             k_b, k_c = jax.random.split(key) if objective == "bce_contrast" else (key, None)
             b = value_batch(cfg, data, enc_params, wm_params, k_b, B)
@@ -915,7 +1016,8 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
 
     embed = embedder(text_table)
     print(f"[jvf] loading {len(train_eps)} training episodes of {str(data_dir)!r} onto {jax.devices()[0]}", flush=True)
-    data = load_device_data(ds, train_eps, embed, block_seg=cfg.color_augment > 0 and "value" in stages)
+    data = load_device_data(ds, train_eps, embed, block_seg=cfg.color_augment > 0 and "value" in stages,
+                            phrasings=cfg.paraphrase_augment > 0 and "value" in stages)
 
     manifest = _read_manifest(out)
     data_digest = dataset_digest(ds)
@@ -993,6 +1095,12 @@ def main(argv=None) -> int:
     ap.add_argument("--color-augment", type=float, default=None,
                     help="value stage: share of episodes shown with permuted block colours at each step (needs a "
                          "dataset with block masks; default: the config's)")
+    ap.add_argument("--shift-augment", type=int, default=None,
+                    help="value stage: translate each episode's frames by up to this many pixels at each step "
+                         "(default: the config's, 0)")
+    ap.add_argument("--paraphrase-augment", type=float, default=None,
+                    help="value stage: share of scene-instruction texts re-phrased with a random train phrasing at "
+                         "each step (default: the config's)")
     ap.add_argument("--wm-residual", action="store_true",
                     help="world model predicts z_t + a zero-initialised projection (copy-last at init; "
                          "experiments.wm_residual)")
@@ -1014,6 +1122,10 @@ def main(argv=None) -> int:
             cfg = dataclasses.replace(cfg, value_objective=args.value_objective)
         if args.color_augment is not None:
             cfg = dataclasses.replace(cfg, color_augment=args.color_augment)
+        if args.shift_augment is not None:
+            cfg = dataclasses.replace(cfg, shift_augment=args.shift_augment)
+        if args.paraphrase_augment is not None:
+            cfg = dataclasses.replace(cfg, paraphrase_augment=args.paraphrase_augment)
         if args.value_trunk is not None:
             cfg = with_value_trunk(cfg, args.value_trunk)
         if args.wm_residual:

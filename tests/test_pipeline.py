@@ -243,6 +243,76 @@ def test_frames_at_repaints_the_blocks_of_permuted_episodes():
                                   img.reshape(got.shape))
 
 
+def test_shift_augment_translates_every_frame_of_an_episode_alike():
+    """shift_augmented + frames_at against numpy's edge padding: each episode's frames move by its own (dy, dx)."""
+    import jax
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(2)
+    E, T, hw, s = 5, 3, 12, 3
+    img = rng.integers(0, 256, size=(E, T, hw, hw, 3)).astype(np.uint8)
+    data = {"images": jnp.asarray(img), "valid": jnp.full((E,), T - 1, jnp.int32)}
+    aug = pipeline.shift_augmented(data, jax.random.key(4), s)
+    sh = np.asarray(aug["shift"])
+    assert sh.shape == (E, 2) and np.abs(sh).max() <= s and (sh != 0).any()
+    ep, t = np.repeat(np.arange(E), T), np.tile(np.arange(T), E)
+    got = np.asarray(pipeline.frames_at(aug, jnp.asarray(ep), jnp.asarray(t))).reshape(img.shape)
+    for e in range(E):
+        dy, dx = sh[e]
+        padded = np.pad(img[e], ((0, 0), (s, s), (s, s), (0, 0)), mode="edge")
+        want = padded[:, s - dy: s - dy + hw, s - dx: s - dx + hw]
+        np.testing.assert_array_equal(got[e], want)
+    with pytest.raises(pipeline.PipelineError, match="shift_augment"):
+        dataclasses.replace(pipeline.get_config("tiny"), shift_augment=-1)
+
+
+def test_paraphrase_augment_rephrases_the_same_instruction():
+    """text_specs against the texts a dataset records, and paraphrase_augmented against render_text: with p = 1
+    every text becomes the embedding of its own spec in some train phrasing; with p = 0 nothing changes."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs import language as lang
+    from envs.tasks import ALL_SPECS, TASK_NAMES
+
+    vocab: dict[str, np.ndarray] = {}
+
+    def embed(texts):  # a fake, injective text embedding (no MiniLM needed)
+        return np.stack([vocab.setdefault(t, np.random.default_rng(len(vocab)).normal(size=8).astype(np.float32)) for t in texts])
+
+    bcol, wcol = np.array([[4, 0, 2], [1, 3, 5]]), np.array([[5, 1], [0, 2]])
+    spec = pipeline.text_specs(bcol, wcol)  # [2, 16, 3]
+    for e in range(2):
+        for r, (task, a, b) in enumerate(ALL_SPECS):
+            name = TASK_NAMES[task]
+            want_b = wcol[e, b] if name == "place" else bcol[e, b]
+            assert lang.render_text(name, *spec[e, r, 1:], phrasing=5) == \
+                lang.render_text(name, bcol[e, a], want_b, phrasing=5)
+    table = pipeline.phrasing_table(embed)  # [4, C, C, P, 8]
+    P = table.shape[3]
+    assert P == max(len(lang.phrasings(t, "train")) for t in TASK_NAMES)
+    held_out = {lang.render_text(t, 0, 1, phrasing=k, split="heldout_paraphrase") for t in TASK_NAMES
+                for k in range(len(lang.phrasings(t, "heldout_paraphrase")))}
+    rec = [[lang.render_text(TASK_NAMES[t], *spec[e, r, 1:], phrasing=0) for r, (t, _, _) in enumerate(ALL_SPECS)]
+           for e in range(2)]
+    data = {"text": jnp.asarray(np.stack([embed(row) for row in rec])), "text_spec": jnp.asarray(spec),
+            "text_table": jnp.asarray(table)}
+    got = np.asarray(pipeline.paraphrase_augmented(data, jax.random.key(0), 1.0)["text"])
+    by_vec = {v.tobytes(): t for t, v in vocab.items()}
+    changed = 0
+    for e in range(2):
+        for r, (t, _, _) in enumerate(ALL_SPECS):
+            text = by_vec[got[e, r].tobytes()]
+            options = {lang.render_text(TASK_NAMES[t], *spec[e, r, 1:], phrasing=k) for k in range(P)}
+            assert text in options and text not in held_out
+            changed += text != rec[e][r]
+    assert changed > 16
+    np.testing.assert_array_equal(np.asarray(pipeline.paraphrase_augmented(data, jax.random.key(0), 0.0)["text"]),
+                                  np.asarray(data["text"]))
+    with pytest.raises(pipeline.PipelineError, match="phrasing table"):
+        pipeline.paraphrase_augmented({"text": data["text"]}, jax.random.key(0), 1.0)
+
+
 def test_text_table_round_trip(tmp_path):
     texts = ["open the drawer", "pick up the red block"]
     enc = language.default_encoder()
