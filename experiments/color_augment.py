@@ -14,7 +14,9 @@ scenes they never saw, which the JSON records). Every variant trains on the same
 scored by ``jvf.evaluate.value_metrics`` on its last ``--heldout-fraction`` (never trained on by any variant), or
 with ``--eval-data`` on every episode of another dataset (fresh scenes):
 success AUC (real and imagined latents), own instruction first among the 16 scene instructions in success states
-(with the share of misses that pick the same task on another block), and progress rho. Writes the JSON (``--out``) and
+(with the share of misses that pick the same task on another block), and progress rho. Own-first is also scored with
+every scene instruction in its task's first template (the colour words alone differ) and on the training episodes
+(what the value learned, against what generalises). Writes the JSON (``--out``) and
 a markdown table beside it.
 """
 from __future__ import annotations
@@ -26,27 +28,29 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import provenance, write_json_and_markdown
+from experiments.common import markdown_head, provenance, scored_on, write_json_and_markdown
 from experiments.value_objectives import FROZEN, _dirty_files, _fmt, prepare
 from jvf import checkpoint, evaluate, pipeline
 
 
 def markdown(res: dict) -> str:
-    where = "held-out episodes" if res["eval_data"] == res["data"] else f"all episodes of `{res['eval_data']}`"
-    lines = [f"# Colour augmentation of the value trained on `{res['data']}`, scored on {where}", "",
-             f"`{res['provenance']['command']}`", "",
+    lines = markdown_head(f"Colour augmentation of the value trained on `{res['data']}`, scored on {scored_on(res)}",
+                          res) + [
              f"Git revision {res['provenance']['git_revision']}; config `{res['config']}`, objective "
              f"`{res['objective']}`, value stage {res['steps']} steps, batch {res['batch']}, seed {res['seed']}, on the "
              f"frozen encoder and world model of `{res['ckpt']}` (trained on this dataset: "
              f"{res['same_data_as_ckpt']}); {res['train_episodes']} training and {res['heldout_episodes']} held-out "
              f"episodes (scored); {res['provenance']['device']} ({res['provenance']['backend']}).", "",
-             "| value trunk | color_augment | shift px | paraphrase | AUC real | AUC imagined | own instruction first | misses: same task, other block | "
-             "progress rho | success states | train s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| value trunk | color_augment | shift px | paraphrase | AUC real | AUC imagined | own instruction first "
+             "| own first, one template per task | own first, training episodes | misses: same task, other block | "
+             "progress rho | success states | train s |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         m = r["metrics"]
         lines.append(f"| {r.get('trunk', 'attention')} | {r['color_augment']} | {r.get('shift_augment', 0)} | "
                      f"{r.get('paraphrase_augment', 0)} | {_fmt(m.get('auc_real'))} | {_fmt(m.get('auc_imagined'))} | "
-                     f"{_fmt(m.get('own_ranks_first'))} | {_fmt(m.get('not_first_same_task_other_object'))} | "
+                     f"{_fmt(m.get('own_ranks_first'))} | {_fmt(r.get('own_first_fixed_phrasing'))} | "
+                     f"{_fmt(r.get('own_first_training_episodes'))} | "
+                     f"{_fmt(m.get('not_first_same_task_other_object'))} | "
                      f"{_fmt(m.get('progress_spearman_mean'))} | {m.get('success_states')} | "
                      f"{r['train_seconds']:.0f} |")
     if res.get("git_dirty_files"):

@@ -25,6 +25,16 @@ def provenance() -> dict:
     }
 
 
+def markdown_head(title: str, res: dict) -> list[str]:
+    """The first lines of a result's markdown: its title, then the command that made it (``res["provenance"]``)."""
+    return [f"# {title}", "", f"`{res['provenance']['command']}`", ""]
+
+
+def scored_on(res: dict) -> str:
+    """What a result was scored on: "held-out episodes" of its ``data``, or all episodes of its ``eval_data``."""
+    return "held-out episodes" if res["eval_data"] == res["data"] else f"all episodes of `{res['eval_data']}`"
+
+
 def write_json(path: str, payload: dict) -> None:
     """Write JSON atomically (temp file + rename), creating the folder."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

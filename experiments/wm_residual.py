@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import provenance, write_json_and_markdown
+from experiments.common import markdown_head, provenance, scored_on, write_json_and_markdown
 from experiments.rq3_rollout_loss import link_agent_dir, train_world_model_arm
 from jvf import data as data_mod
 from jvf import evaluate, pipeline
@@ -34,9 +34,7 @@ HORIZONS = tuple(range(1, 11))
 
 
 def markdown(res: dict) -> str:
-    where = "held-out episodes" if res["eval_data"] == res["data"] else f"all episodes of `{res['eval_data']}`"
-    lines = [f"# World model with a direct vs a residual output head, scored on {where}", "",
-             f"`{res['provenance']['command']}`", "",
+    lines = markdown_head(f"World model with a direct vs a residual output head, scored on {scored_on(res)}", res) + [
              f"Git revision {res['provenance']['git_revision']}; config `{res['config']}`, {res['wm_steps']} steps, "
              f"batch {res['wm_batch']}, rollout loss over {res['rollout_steps']} steps, on the frozen encoder of "
              f"`{res['ckpt']}`; {res['train_episodes']} training and {res['eval_episodes']} scored episodes; "
@@ -125,7 +123,6 @@ def main(argv=None) -> int:
            "rollout_steps": cfg.wm.rollout_steps, "train_episodes": int(len(train_eps)),
            "eval_episodes": int(len(held_eps)), "residual_agent_dir": str(agent), "arms": results}
     write_json_and_markdown(args.out, res, markdown(res))
-    print(markdown(res))
     return 0
 
 
