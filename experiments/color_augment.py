@@ -161,16 +161,30 @@ def main(argv=None) -> int:
 
     if eval_ds is not ds:
         held_eps = np.arange(len(eval_ds))
-    held = pipeline.load_device_data(eval_ds, held_eps, embedder(args.text_table))
+    embed = embedder(args.text_table)
+    held = pipeline.load_device_data(eval_ds, held_eps, embed, phrasings=True)
+    # The same states with every scene instruction in its task's first template ("pick up the {a} block", ...):
+    # own-first then measures the colour (and object) words alone, with no wording differences between the texts.
+    spec = held["text_spec"]
+    held_fixed = dict(held, text=held["text_table"][spec[..., 0], spec[..., 1], spec[..., 2], 0])
+    train_data = pipeline.load_device_data(ds, train_eps, embed)
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
     wm_params, wcfg = pipeline.load_stage(ckpt, "world_model")
     rows = []
     for trunk, p, expected, out, st in runs:
         v_params, vcfg = pipeline.load_stage(out, "value", expected)
-        print(f"[jvf] evaluating trunk {trunk}, color_augment={p:g} on {len(held_eps)} held-out episodes", flush=True)
-        m = evaluate.value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held, H=vcfg.horizon, seed=0)
+        print(f"[jvf] evaluating trunk {trunk}, color_augment={p:g} on {len(held_eps)} held-out episodes, then "
+              f"with one template per task, then on the {len(train_eps)} training episodes", flush=True)
+
+        def score(d):
+            return evaluate.value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, d, H=vcfg.horizon, seed=0)
+
+        m, m_fixed, m_train = score(held), score(held_fixed), score(train_data)
         rows.append({"trunk": trunk, "color_augment": p, "shift_augment": base.shift_augment,
-                     "paraphrase_augment": base.paraphrase_augment, "metrics": m, "train_seconds": st["metrics"]["seconds"],
+                     "paraphrase_augment": base.paraphrase_augment, "metrics": m,
+                     "own_first_fixed_phrasing": m_fixed.get("own_ranks_first"),
+                     "own_first_training_episodes": m_train.get("own_ranks_first"),
+                     "train_seconds": st["metrics"]["seconds"],
                      "train_steps": st["metrics"]["steps_done"], "train_final_metrics": st["metrics"],
                      "train_git_revision": st["git_revision"], "train_command": st["command"],
                      "checkpoint_dir": str(out)})
