@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import time
 from pathlib import Path
 
@@ -116,7 +117,7 @@ def main(argv=None) -> int:
         results[name] = {"world_model": evaluate.world_model_metrics(p, wcfg, enc_params, ecfg, held,
                                                                       horizons=HORIZONS, seed=0),
                          "train": info, "eval_seconds": time.time() - t0}
-    command = "python -m experiments.wm_residual " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
+    command = "python -m experiments.wm_residual " + " ".join(argv if argv is not None else sys.argv[1:])
     res = {"provenance": dict(provenance(), command=command), "ckpt": str(ckpt), "env": man["env"],
            "data": args.data, "data_digest": digest, "eval_data": args.eval_data or args.data,
            "config": cfg.name, "wm_steps": cfg.wm_train.steps, "wm_batch": cfg.wm_train.batch,

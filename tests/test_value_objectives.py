@@ -66,6 +66,10 @@ def test_colour_augment_experiment_trains_each_share_and_refuses_maskless_data(t
         assert man["configs"]["fields"]["color_augment"] == r["color_augment"]
         assert r["train_steps"] == 3 and np.isfinite(r["train_final_metrics"]["loss"])
         assert 0.0 <= r["metrics"]["auc_real"] <= 1.0
+        # Own-first with one template per task is scored on the same success states as own-first itself.
+        assert (r["own_first_fixed_phrasing"] is None) == (r["metrics"].get("own_ranks_first") is None)
+        for k in ("own_first_fixed_phrasing", "own_first_training_episodes"):
+            assert k in r and (r[k] is None or 0.0 <= r[k] <= 1.0), (k, r[k])
     assert (tmp_path / "res.md").read_text().count("\n| ") == 3  # header + 2 rows
     # The same dataset with its block masks removed, as written before they existed.
     old = tmp_path / "old"
