@@ -9,15 +9,15 @@ For each share p of ``--augment`` the value stage is trained from scratch into `
 ``color_augment = p``, on top of the checkpoint's frozen encoder and world model (copied there, never retrained). p = 0
 is the baseline: the same training without augmentation. ``--trunk attention,film_max`` trains every share with
 each value trunk (``jvf.value.ValueConfig.trunk``; work dirs aug_<p>_<trunk>, and aug_<p> for the default
-attention). ``--data`` must hold block masks (datasets generated since ``block_seg`` exists); it need not be the checkpoint's training data (the encoder and world model are then scored on
-scenes they never saw, which the JSON records). Every variant trains on the same first episodes of ``--data`` and is
+attention). ``--data`` must hold block masks (datasets generated since ``block_seg`` exists); it need not be the
+checkpoint's training data (the encoder and world model are then scored on scenes they never saw, which the JSON
+records). Every variant trains on the same first episodes of ``--data`` and is
 scored by ``jvf.evaluate.value_metrics`` on its last ``--heldout-fraction`` (never trained on by any variant), or
 with ``--eval-data`` on every episode of another dataset (fresh scenes):
 success AUC (real and imagined latents), own instruction first among the 16 scene instructions in success states
 (with the share of misses that pick the same task on another block), and progress rho. Own-first is also scored with
 every scene instruction in its task's first template (the colour words alone differ) and on the training episodes
-(what the value learned, against what generalises). Writes the JSON (``--out``) and
-a markdown table beside it.
+(what the value learned, against what generalises). Writes the JSON (``--out``) and a markdown table beside it.
 """
 from __future__ import annotations
 
@@ -71,7 +71,8 @@ def main(argv=None) -> int:
                     help="comma-separated value trunks (jvf.value.ValueConfig.trunk), each trained with every share, "
                          "e.g. attention,film_max")
     ap.add_argument("--shift-augment", type=int, default=0,
-                    help="every variant also translates frames by up to this many pixels (PipelineConfig.shift_augment)")
+                    help="every variant also translates frames by up to this many pixels "
+                         "(PipelineConfig.shift_augment)")
     ap.add_argument("--paraphrase-augment", type=float, default=0.0,
                     help="every variant also re-phrases this share of the texts (PipelineConfig.paraphrase_augment)")
     ap.add_argument("--value-steps", type=int, default=None, help="default: the checkpoint config's")
@@ -165,8 +166,7 @@ def main(argv=None) -> int:
     held = pipeline.load_device_data(eval_ds, held_eps, embed, phrasings=True)
     # The same states with every scene instruction in its task's first template ("pick up the {a} block", ...):
     # own-first then measures the colour (and object) words alone, with no wording differences between the texts.
-    spec = held["text_spec"]
-    held_fixed = dict(held, text=held["text_table"][spec[..., 0], spec[..., 1], spec[..., 2], 0])
+    held_fixed = dict(held, text=pipeline.phrased_texts(held, 0))
     train_data = pipeline.load_device_data(ds, train_eps, embed)
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
     wm_params, wcfg = pipeline.load_stage(ckpt, "world_model")

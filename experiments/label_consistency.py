@@ -91,7 +91,8 @@ def main(argv=None) -> int:
         f"| pick success: the highest block is the instruction's block | {lf['highest_is_own']} | {lf['episodes']} |",
         f"| pick success: the most-moved (or vanished) mask is the instruction's block | "
         f"{lf['mask_moved_most_is_own']} | {lf['episodes']} |", "",
-        f"In {lf['own_mask_hidden']} of the {lf['episodes']} pick successes the held block has no visible pixel."]) + "\n"
+        f"In {lf['own_mask_hidden']} of the {lf['episodes']} pick successes the held block has no visible "
+        "pixel."]) + "\n"
     write_json_and_markdown(args.out, res, md)
     return 0
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -49,6 +48,25 @@ def link_agent_dir(ckpt: Path, world_model_dir: Path, dst: Path) -> Path:
     return dst
 
 
+def checked_world_model_checkpoint(ckpt: Path, data_dir: str):
+    """What an experiment that retrains a checkpoint's world model needs to hold: a manifest and a finished
+    world_model stage, a config that has not changed since, and ``data_dir`` being the dataset it was trained on.
+    -> (manifest, PipelineConfig, Dataset, dataset digest); ValueError naming what does not hold (DataError for an
+    unreadable dataset)."""
+    man = pipeline._read_manifest(ckpt)
+    if not man or not pipeline.stage_done(ckpt, "world_model"):
+        raise ValueError(f"{ckpt} has no manifest or no finished world_model stage")
+    cfg = pipeline.get_config(man["config"])
+    differ = pipeline.config_mismatch(man.get("configs"), cfg)
+    if differ:
+        raise ValueError(f"config {man['config']!r} changed since {ckpt} was trained ({', '.join(differ)})")
+    ds = data_mod.Dataset(data_dir)
+    digest = pipeline.dataset_digest(ds)
+    if man.get("data_digest") != digest:
+        raise ValueError(f"{data_dir} is not the dataset {ckpt} was trained on")
+    return man, cfg, ds, digest
+
+
 def train_world_model_arm(cfg: pipeline.PipelineConfig, ds, train_eps, embed, enc_params, out_dir: Path):
     """Train the world model of ``cfg`` on episodes ``train_eps`` of ``ds`` over the frozen encoder, with the key
     derivation of ``jvf.pipeline.run``, into ``out_dir`` (resumable: a finished checkpoint there is loaded, an
@@ -74,17 +92,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     ckpt = Path(args.ckpt)
-    man = pipeline._read_manifest(ckpt)
-    if not pipeline.stage_done(ckpt, "world_model"):
-        raise SystemExit(f"rq3: {ckpt} has no finished world_model stage")
-    cfg = pipeline.get_config(man["config"])
-    differ = pipeline.config_mismatch(man.get("configs"), cfg)
-    if differ:
-        raise SystemExit(f"rq3: config {man['config']!r} changed since {ckpt} was trained ({', '.join(differ)})")
-    ds = data_mod.Dataset(args.data)
-    digest = hashlib.sha256(json.dumps(ds.manifest["shards"], sort_keys=True).encode()).hexdigest()
-    if man.get("data_digest") != digest:
-        raise SystemExit(f"rq3: {args.data} is not the dataset {ckpt} was trained on")
+    try:
+        man, cfg, ds, digest = checked_world_model_checkpoint(ckpt, args.data)
+    except ValueError as e:
+        raise SystemExit(f"rq3: {e}") from None
     from jvf.language import embedder
 
     embed = embedder(args.text_table)

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.common import markdown_head, provenance, scored_on, write_json_and_markdown
-from experiments.rq3_rollout_loss import link_agent_dir, train_world_model_arm
+from experiments.rq3_rollout_loss import checked_world_model_checkpoint, link_agent_dir, train_world_model_arm
 from jvf import data as data_mod
 from jvf import evaluate, pipeline
 
@@ -46,9 +46,11 @@ def markdown(res: dict) -> str:
     for name, r in res["arms"].items():
         wmr, tr = r["world_model"], r["train"]
         ratios = " | ".join(f"{wmr[f'h{h}']['ratio']:.3f}" if f"h{h}" in wmr else "n/a" for h in HORIZONS)
-        lines.append(f"| {name} | {ratios} | {tr.get('loss', float('nan')):.4f} | {tr.get('seconds', float('nan')):.0f} |")
-    lines += ["", "Copy-last L1: " + ", ".join(f"h={h} {res['arms']['direct']['world_model'][f'h{h}']['copy_last_l1']:.4f}"
-                                              for h in HORIZONS if f"h{h}" in res["arms"]["direct"]["world_model"])]
+        lines.append(f"| {name} | {ratios} | {tr.get('loss', float('nan')):.4f} | "
+                     f"{tr.get('seconds', float('nan')):.0f} |")
+    direct = res["arms"]["direct"]["world_model"]
+    lines += ["", "Copy-last L1: " + ", ".join(f"h={h} {direct[f'h{h}']['copy_last_l1']:.4f}"
+                                              for h in HORIZONS if f"h{h}" in direct)]
     return "\n".join(lines) + "\n"
 
 
@@ -63,27 +65,19 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     def fail(msg: str) -> int:
-        print(f"error: {msg}", flush=True)
+        print(f"error: {msg}", file=sys.stderr, flush=True)
         return 2
 
     ckpt = Path(args.ckpt)
-    man = pipeline._read_manifest(ckpt)
-    if not man or not pipeline.stage_done(ckpt, "world_model"):
-        return fail(f"{ckpt} has no manifest or no finished world_model stage")
-    cfg = pipeline.get_config(man["config"])
-    differ = pipeline.config_mismatch(man.get("configs"), cfg)
-    if differ:
-        return fail(f"config {man['config']!r} changed since {ckpt} was trained ({', '.join(differ)})")
-    if cfg.wm.residual:
-        return fail(f"{ckpt}'s world model is already residual")
     try:
-        ds = data_mod.Dataset(args.data)
+        man, cfg, ds, digest = checked_world_model_checkpoint(ckpt, args.data)
         eval_ds = data_mod.Dataset(args.eval_data) if args.eval_data else ds
     except data_mod.DataError as e:
         return fail(f"dataset: {e}")
-    digest = pipeline.dataset_digest(ds)
-    if man.get("data_digest") != digest:
-        return fail(f"{args.data} is not the dataset {ckpt} was trained on")
+    except ValueError as e:
+        return fail(str(e))
+    if cfg.wm.residual:
+        return fail(f"{ckpt}'s world model is already residual")
     if eval_ds is not ds and (pipeline.dataset_digest(eval_ds) == digest or eval_ds.config["env"] != man["env"]):
         return fail("--eval-data must be another dataset of the checkpoint's env")
     try:

@@ -48,6 +48,7 @@ import os
 import shutil
 import sys
 import time
+import typing
 from pathlib import Path
 from typing import Callable
 
@@ -67,12 +68,6 @@ Array = jax.Array
 STAGES = ("encoder", "world_model", "prior", "value")
 MANIFEST = "manifest.json"
 VALUE_OBJECTIVES = ("bce_rank", "bce_contrast", "bce", "rank", "td")
-# PipelineConfig fields added after checkpoints were shipped, with the value that a manifest written before the field
-# existed implies: what the code did then (value_objective), or the default of a field that only an objective added
-# with it reads (td_cql_margin, contrast_weight). The manifest's config check reads a missing field as this value.
-FIELDS_ADDED_LATER = {"value_objective": "bce_rank", "td_cql_margin": 1.0, "contrast_weight": 1.0,
-                      "color_augment": 0.0, "paraphrase_augment": 0.0,
-                      "shift_augment": 0}
 
 
 class Paused(Exception):
@@ -102,6 +97,14 @@ class StageConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PipelineConfig:
+    # Fields added after checkpoints were shipped, with the value that a manifest written before the field existed
+    # implies: what the code did then (value_objective), or the default of a field that only an objective added with
+    # it reads (td_cql_margin, contrast_weight). jvf.checkpoint.complete_config_json reads a missing field as this
+    # value, here and in the nested stage configs (their own FIELDS_ADDED_LATER).
+    FIELDS_ADDED_LATER: typing.ClassVar[dict] = {"value_objective": "bce_rank", "td_cql_margin": 1.0,
+                                                 "contrast_weight": 1.0, "color_augment": 0.0,
+                                                 "paraphrase_augment": 0.0, "shift_augment": 0}
+
     name: str
     jepa: jepa.JEPAConfig
     wm: wm.WorldModelConfig
@@ -150,6 +153,9 @@ class PipelineConfig:
     @property
     def encoder(self) -> enc.EncoderConfig:
         return self.jepa.encoder
+
+
+FIELDS_ADDED_LATER = PipelineConfig.FIELDS_ADDED_LATER
 
 
 def _derive(name, ecfg: enc.EncoderConfig, *, jepa_kw, wm_kw, flow_kw, value_kw, stages, **kw) -> PipelineConfig:
@@ -316,12 +322,18 @@ def paraphrase_augmented(data: dict, key: Array, prob: float) -> dict:
     colours and success labels are unchanged; only the wording moves, so wording cannot stand in for the colour."""
     if "text_table" not in data:
         raise PipelineError("paraphrase augmentation needs the phrasing table: load_device_data(..., phrasings=True)")
-    spec, table = data["text_spec"], data["text_table"]  # [E, 16, 3], [4, C, C, P, 384]
+    shape = data["text_spec"].shape[:2]  # [E, 16]
     k_on, k_ph = jax.random.split(key)
-    on = jax.random.uniform(k_on, spec.shape[:2]) < prob  # [E, 16]
-    ph = jax.random.randint(k_ph, spec.shape[:2], 0, table.shape[3])  # [E, 16]
-    new = table[spec[..., 0], spec[..., 1], spec[..., 2], ph]  # [E, 16, 384]
-    return dict(data, text=jnp.where(on[..., None], new, data["text"]))
+    on = jax.random.uniform(k_on, shape) < prob  # [E, 16]
+    ph = jax.random.randint(k_ph, shape, 0, data["text_table"].shape[3])  # [E, 16]
+    return dict(data, text=jnp.where(on[..., None], phrased_texts(data, ph), data["text"]))
+
+
+def phrased_texts(data: dict, phrasing) -> Array:
+    """The scene-instruction texts of every episode in train phrasing ``phrasing`` (an int, or [E, 16] i32 per
+    text), from ``load_device_data(..., phrasings=True)``'s table -> [E, 16, 384]."""
+    spec = data["text_spec"]  # [E, 16, 3]
+    return data["text_table"][spec[..., 0], spec[..., 1], spec[..., 2], phrasing]
 
 
 def dataset_digest(ds) -> str:
@@ -969,15 +981,15 @@ def require_same_camera(manifest: dict, ds, what: str, data_dir) -> None:
 
 def config_mismatch(stored: dict | None, cfg: PipelineConfig) -> list[str]:
     """Top-level PipelineConfig fields where a manifest's stored ``configs`` differs from ``cfg`` ([] = same; a
-    manifest without configs matches anything). A field in FIELDS_ADDED_LATER that the manifest lacks reads as the
-    value it implies, so manifests written before the field existed stay valid."""
+    manifest without configs matches anything). A field in PipelineConfig.FIELDS_ADDED_LATER (or a stage config's)
+    that the manifest lacks reads as the value it implies, so manifests written before the field existed stay valid."""
     if stored is None:
         return []
     now = checkpoint.config_to_json(cfg)
     if not isinstance(stored, dict) or stored.get("type") != now["type"]:
         return ["type"]
-    fields = checkpoint.complete_config_json(stored, PipelineConfig).get("fields", {})
-    old = {**FIELDS_ADDED_LATER, **fields}
+    fields = stored.get("fields", {})
+    old = checkpoint.complete_config_json(stored, PipelineConfig).get("fields", {})
     if "td_cql_margin" not in fields and old["value_objective"] == "td":
         old["td_cql_margin"] = None  # td stages trained before the margin existed used the unbounded CQL penalty
     names = sorted(set(old) | set(now["fields"]))
