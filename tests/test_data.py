@@ -370,6 +370,15 @@ def test_iterate_and_bench(synth):
     assert res["dataset"]["episodes"] == 6
 
 
+def test_bench_cli_records_what_made_the_numbers(synth, tmp_path, capsys):
+    out = tmp_path / "r" / "bench.json"
+    assert data.main(["bench", str(synth.root), "--batch", "4", "--iters", "1", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["provenance"]["command"] == f"python -m jvf.data bench {synth.root} --batch 4 --iters 1 --out {out}"
+    assert {"git_revision", "device", "backend", "date_utc"} <= set(res["provenance"])
+    assert res["windows"]["batch"] == 4 and json.loads(capsys.readouterr().out) == res
+
+
 def test_dataset_errors(tmp_path):
     with pytest.raises(DataError, match="manifest.json.*does not exist"):
         Dataset(tmp_path)
