@@ -20,6 +20,11 @@ no stage has seen).
   cross-entropy over the scene's three colours (location-invariant, so it can learn to count colours); tokens: the
   encoder's, and raw pixel patches of 2 and 16 px.
 
+- ``value``: with ``--value-ckpt NAME=DIR`` (repeatable), a trained checkpoint's value ensemble on its own encoder's
+  latents, scoring the scene's three "pick up" instructions (as phrased in the episode); its choice is the block of
+  the highest-scoring one. This is the value's "own instruction first" restricted to the pick instructions, which
+  is where every miss falls.
+
 Accuracy on fresh scenes is also split by whether one of the scene's two bowls has the held block's colour (bowls
 and blocks draw from the same palette). Writes the JSON and a markdown table beside it.
 """
@@ -154,6 +159,24 @@ def token_mlp_probe(tok_tr, ss_tr, tok_te, ss_te, num_colours: int, *, steps: in
             "train_accuracy": float((pred(tok_tr, ss_tr["scene"]) == ss_tr["held"]).mean())}
 
 
+def value_choice(ckpt: Path, frames: np.ndarray, texts: np.ndarray, scene: np.ndarray) -> np.ndarray:
+    """A checkpoint's value on its encoder's latents of frames [M, h, w, 3] u8, under each episode's 16 scene texts
+    texts [M, 16, 384]; -> [M] the colour of the block whose "pick up" instruction scores highest."""
+    from envs.tasks import ALL_SPECS, TASK_IDS
+    from jvf import value as value_mod
+
+    man = pipeline._read_manifest(ckpt)
+    cfg = pipeline.get_config(man["config"])
+    enc_params, ecfg = pipeline.load_stage(ckpt, "encoder", cfg.encoder)
+    v_params, vcfg = pipeline.load_stage(ckpt, "value", cfg.value)
+    rows = np.nonzero(ALL_SPECS[:, 0] == TASK_IDS["pick"])[0]  # the 3 pick instructions, block ALL_SPECS[r, 1]
+    score = jax.jit(jax.vmap(lambda z, cc: jax.vmap(lambda c: value_mod.score(v_params, vcfg, z, c))(cc)))
+    z = evaluate._encode_all(enc_params, ecfg, frames)  # [M, N, D]
+    v = np.concatenate([np.asarray(score(jnp.asarray(z[i:i + 256]), jnp.asarray(texts[i:i + 256][:, rows])))
+                        for i in range(0, len(z), 256)])  # [M, 3]
+    return scene[np.arange(len(v)), ALL_SPECS[rows, 1][v.argmax(1)]]
+
+
 def pixel_tokens(frames: np.ndarray, q: int) -> np.ndarray:
     """frames [M, h, w, 3] u8 -> [M, (h/q)(w/q), q*q*3] f32 in [0, 1]: non-overlapping q x q patches."""
     M, h, w, _ = frames.shape
@@ -192,6 +215,10 @@ def main(argv=None) -> int:
     ap.add_argument("--data", required=True, help="pick dataset with block masks to fit on")
     ap.add_argument("--eval-data", required=True, help="another pick dataset with block masks to score on")
     ap.add_argument("--mlp-steps", type=int, default=1500)
+    ap.add_argument("--value-ckpt", action="append", default=[], metavar="NAME=DIR",
+                    help="also score this checkpoint's value on the same states (repeatable)")
+    ap.add_argument("--text-table", default=None, help="MiniLM table for --value-ckpt (see jvf.language)")
+    ap.add_argument("--skip-probes", action="store_true", help="only the rules and --value-ckpt")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
 
@@ -208,9 +235,19 @@ def main(argv=None) -> int:
         ds, eval_ds = data_mod.Dataset(args.data), data_mod.Dataset(args.eval_data)
         for d in (ds, eval_ds):
             pipeline.require_same_camera(man, d, args.ckpt, str(d.root))
+        values = dict(v.split("=", 1) for v in args.value_ckpt)
+        if len(values) != len(args.value_ckpt):
+            raise ValueError("--value-ckpt takes NAME=DIR with distinct names")
         no_text = lambda texts: np.zeros((len(texts), 1), np.float32)  # noqa: E731 (no probe reads the texts)
+        if values:
+            from jvf.language import embedder
+
+            text_embed = embedder(args.text_table)
+            for d in values.values():
+                pipeline.require_same_camera(pipeline._read_manifest(Path(d)), eval_ds, d, str(eval_ds.root))
         tr = pipeline.load_device_data(ds, np.arange(len(ds)), no_text, block_seg=True)
-        te = pipeline.load_device_data(eval_ds, np.arange(len(eval_ds)), no_text, block_seg=True)
+        te = pipeline.load_device_data(eval_ds, np.arange(len(eval_ds)), text_embed if values else no_text,
+                                       block_seg=True)
     except (data_mod.DataError, pipeline.PipelineError, ValueError, KeyError, OSError) as e:
         return fail(str(e))
     C = len(COLOR_NAMES)
@@ -224,8 +261,17 @@ def main(argv=None) -> int:
                    **scored(block_mask_rule(te, ss_te, C), ss_te)),
               dict(probe="rule, colour pixels", features="pixels by nearest palette chromaticity",
                    **scored(colour_pixel_rule(fr_te, ss_te["scene"], COLOR_RGB[:, :3]), ss_te))]
+    for name, d in values.items():
+        print(f"[jvf] value of {name}", flush=True)
+        try:
+            pred = value_choice(Path(d), fr_te, np.asarray(te["text"])[ss_te["ep"]], ss_te["scene"])
+        except (pipeline.PipelineError, ValueError, KeyError, OSError) as e:
+            return fail(f"--value-ckpt {name}: {e}")
+        probes.append(dict(probe="value", features=f"{name} (`{d}`)", **scored(pred, ss_te)))
     for p in probes:
         print(f"[jvf] {p['probe']}: {p['accuracy']:.3f}", flush=True)
+    if args.skip_probes:
+        return finish(args, argv, cfg, ds, eval_ds, ss_tr, ss_te, probes)
     rand_params = enc.init(jax.random.key(cfg.seed + 1), ecfg)
     token_sets = {"trained encoder tokens": lambda f: evaluate._encode_all(enc_params, ecfg, f),
                   "random encoder tokens": lambda f: evaluate._encode_all(rand_params, ecfg, f)}
@@ -246,9 +292,14 @@ def main(argv=None) -> int:
         print(f"[jvf] token MLP on {q}x{q} pixel patches", flush=True)
         r = token_mlp_probe(pixel_tokens(fr_tr, q), ss_tr, pixel_tokens(fr_te, q), ss_te, C, steps=args.mlp_steps)
         probes.append(dict(probe="token MLP", features=f"pixel patches {q}x{q}", **scored(r.pop("pred"), ss_te, **r)))
-    for p in probes[2:]:
-        print(f"[jvf] {p['probe']} / {p['features']}: {p['accuracy']:.3f} (training scenes "
-              f"{p['train_accuracy']:.3f})", flush=True)
+    for p in probes:
+        if "train_accuracy" in p:
+            print(f"[jvf] {p['probe']} / {p['features']}: {p['accuracy']:.3f} (training scenes "
+                  f"{p['train_accuracy']:.3f})", flush=True)
+    return finish(args, argv, cfg, ds, eval_ds, ss_tr, ss_te, probes)
+
+
+def finish(args, argv, cfg, ds, eval_ds, ss_tr, ss_te, probes) -> int:
     command = "python -m experiments.color_probe " + " ".join(argv if argv is not None else sys.argv[1:])
     res = {"provenance": dict(provenance(), command=command), "ckpt": args.ckpt, "config": cfg.name,
            "data": args.data, "eval_data": args.eval_data, "train_episodes": len(ds), "eval_episodes": len(eval_ds),

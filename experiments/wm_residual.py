@@ -15,8 +15,8 @@ trained here with the key derivation of ``jvf.pipeline.run`` into ``--work``/res
 ``experiments.closed_loop``. ``--rollout-steps k1,k2`` trains one residual arm per rollout-loss length k (and
 ``--wm-steps`` overrides the step count of every residual arm); an arm other than the checkpoint's k and steps is
 written to ``--work``/residual_k<k>_s<steps>. All arms are scored by ``jvf.evaluate.world_model_metrics`` (the same
-256 windows) against copy-last, on the checkpoint's held-out episodes or on every episode of ``--eval-data`` (fresh scenes). Writes the
-JSON and a markdown table beside it.
+256 windows) against copy-last, on the checkpoint's held-out episodes or on every episode of ``--eval-data`` (fresh
+scenes). Writes the JSON and a markdown table beside it.
 """
 from __future__ import annotations
 

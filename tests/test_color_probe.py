@@ -79,3 +79,25 @@ def test_scored_splits_by_bowl_colour():
     r = cp.scored(np.array([1, 0, 3, 3]), ss)
     assert r == {"accuracy": 0.5, "accuracy_bowl_same_colour": 0.5, "accuracy_no_bowl_same_colour": 0.5}
     assert cp.pixel_tokens(np.arange(2 * 4 * 4 * 3, dtype=np.uint8).reshape(2, 4, 4, 3), 2).shape == (2, 4, 12)
+
+
+def test_value_choice_is_the_block_of_the_best_scoring_pick_instruction(tiny_run):
+    import jax
+    import jax.numpy as jnp
+
+    from jvf import pipeline
+    from jvf import value as value_mod
+
+    _, ckpt, cfg, _ = tiny_run
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (5, 16, 16, 3), dtype=np.uint8)
+    texts = rng.normal(size=(5, len(ALL_SPECS), 384)).astype(np.float32)
+    scene = np.stack([rng.choice(6, 3, replace=False) for _ in range(5)])
+    got = cp.value_choice(ckpt, frames, texts, scene)
+    enc_params, ecfg = pipeline.load_stage(ckpt, "encoder", cfg.encoder)
+    v_params, vcfg = pipeline.load_stage(ckpt, "value", cfg.value)
+    z = pipeline.encode_frames(enc_params, ecfg, jnp.asarray(frames))  # [5, N, D]
+    for i in range(5):
+        v = [float(value_mod.score(v_params, vcfg, z[i], jnp.asarray(texts[i, j]))) for j in PICK]
+        assert got[i] == scene[i, ALL_SPECS[PICK[int(np.argmax(v))], 1]]
+    assert jax.default_backend() in ("cpu", "gpu")
