@@ -46,7 +46,8 @@ def markdown(res: dict) -> str:
              "progress rho | success states | train s |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         m = r["metrics"]
-        lines.append(f"| {r.get('trunk', 'attention')} | {r['color_augment']} | {r.get('shift_augment', 0)} | "
+        mode = "" if not r["color_augment"] or r.get("color_augment_mode", "permute") == "permute" else " (palette)"
+        lines.append(f"| {r.get('trunk', 'attention')} | {r['color_augment']}{mode} | {r.get('shift_augment', 0)} | "
                      f"{r.get('paraphrase_augment', 0)} | {_fmt(m.get('auc_real'))} | {_fmt(m.get('auc_imagined'))} | "
                      f"{_fmt(m.get('own_ranks_first'))} | {_fmt(r.get('own_first_fixed_phrasing'))} | "
                      f"{_fmt(r.get('own_first_training_episodes'))} | "
@@ -75,6 +76,8 @@ def main(argv=None) -> int:
                          "(PipelineConfig.shift_augment)")
     ap.add_argument("--paraphrase-augment", type=float, default=0.0,
                     help="every variant also re-phrases this share of the texts (PipelineConfig.paraphrase_augment)")
+    ap.add_argument("--color-augment-mode", default="permute", choices=pipeline.COLOR_AUGMENT_MODES,
+                    help="how the augmented variants recolour (PipelineConfig.color_augment_mode)")
     ap.add_argument("--value-steps", type=int, default=None, help="default: the checkpoint config's")
     ap.add_argument("--value-objective", default=None, help="default: the checkpoint config's")
     ap.add_argument("--heldout-fraction", type=float, default=None, help="default: the checkpoint config's")
@@ -121,7 +124,8 @@ def main(argv=None) -> int:
                 raise pipeline.PipelineError(f"--heldout-fraction must be in (0, 1), got {args.heldout_fraction}")
             base = dataclasses.replace(base, heldout_fraction=args.heldout_fraction)
         base = dataclasses.replace(base, shift_augment=args.shift_augment,
-                                   paraphrase_augment=args.paraphrase_augment)
+                                   paraphrase_augment=args.paraphrase_augment,
+                                   color_augment_mode=args.color_augment_mode)
         trunks = [t for t in args.trunk.split(",") if t]
         for t in trunks:
             pipeline.with_value_trunk(base, t)
@@ -146,7 +150,8 @@ def main(argv=None) -> int:
     for trunk, p in ((t, p) for t in trunks for p in shares):
         out = work / (f"aug_{p:g}" + ("" if trunk == "attention" else f"_{trunk}")
                       + (f"_shift{base.shift_augment}" if base.shift_augment else "")
-                      + (f"_para{base.paraphrase_augment:g}" if base.paraphrase_augment else ""))
+                      + (f"_para{base.paraphrase_augment:g}" if base.paraphrase_augment else "")
+                      + ("_palette" if p > 0 and base.color_augment_mode == "palette" else ""))
         prepare(ckpt, out, src)
         cfg = dataclasses.replace(pipeline.with_value_trunk(base, trunk), color_augment=p)
         print(f"[jvf] value stage with trunk {trunk}, color_augment={p:g} -> {out}", flush=True)
@@ -180,7 +185,8 @@ def main(argv=None) -> int:
             return evaluate.value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, d, H=vcfg.horizon, seed=0)
 
         m, m_fixed, m_train = score(held), score(held_fixed), score(train_data)
-        rows.append({"trunk": trunk, "color_augment": p, "shift_augment": base.shift_augment,
+        rows.append({"trunk": trunk, "color_augment": p, "color_augment_mode": base.color_augment_mode,
+                     "shift_augment": base.shift_augment,
                      "paraphrase_augment": base.paraphrase_augment, "metrics": m,
                      "own_first_fixed_phrasing": m_fixed.get("own_ranks_first"),
                      "own_first_training_episodes": m_train.get("own_ranks_first"),

@@ -750,6 +750,7 @@ class Dataset:
         out = {k: v[e] for k, v in self.shards[s].items()}
         out["text"] = self.texts[s]["instruction"][e]
         out["scene_instructions"] = self.texts[s]["scene_instructions"][e]
+        out["phrasing"] = self.texts[s]["phrasing"][e]  # [16] the phrasing index each scene text was rendered with
         return out
 
     def _gather(self, field: str, episodes: np.ndarray, starts: np.ndarray, length: int | None) -> np.ndarray:

@@ -25,6 +25,8 @@ skipped, so a killed run resumes at the first unfinished stage):
                shown with its three block colours permuted. Frames are repainted through the dataset's block masks
                (``envs.render.recolor_blocks``), each scene instruction's text is swapped for the one that names the
                new colours, and the labels stay: same geometry, other colour words succeed.
+               ``--color-augment-mode palette``: the three blocks take three distinct colours from the split's whole
+               palette instead of a permutation of their own (``palette_color_augmented``).
                ``--paraphrase-augment p`` (``PipelineConfig.paraphrase_augment``): at every step a share p of the
                scene-instruction texts is swapped for the same instruction in a random train phrasing.
                ``--shift-augment s`` (``PipelineConfig.shift_augment``): each episode's frames are translated by a
@@ -68,6 +70,7 @@ Array = jax.Array
 STAGES = ("encoder", "world_model", "prior", "value")
 MANIFEST = "manifest.json"
 VALUE_OBJECTIVES = ("bce_rank", "bce_contrast", "bce", "rank", "td")
+COLOR_AUGMENT_MODES = ("permute", "palette")  # PipelineConfig.color_augment_mode
 
 
 class Paused(Exception):
@@ -103,7 +106,8 @@ class PipelineConfig:
     # value, here and in the nested stage configs (their own FIELDS_ADDED_LATER).
     FIELDS_ADDED_LATER: typing.ClassVar[dict] = {"value_objective": "bce_rank", "td_cql_margin": 1.0,
                                                  "contrast_weight": 1.0, "color_augment": 0.0,
-                                                 "paraphrase_augment": 0.0, "shift_augment": 0}
+                                                 "paraphrase_augment": 0.0, "shift_augment": 0,
+                                                 "color_augment_mode": "permute"}
 
     name: str
     jepa: jepa.JEPAConfig
@@ -129,6 +133,11 @@ class PipelineConfig:
     # repainted through the dataset's block masks, the scene's instruction texts permuted to match, labels kept).
     # Same geometry, other colours, other succeeding instruction: what the value needs to ground colour words.
     color_augment: float = 0.0
+    # How colour augmentation recolours: "permute" permutes the scene's three block colours among its blocks (6
+    # assignments per scene, the texts' rows permuted); "palette" gives the three blocks three distinct colours drawn
+    # from the dataset split's whole palette (120 assignments with 6 colours; each changed text re-embedded in the
+    # phrasing it was recorded in). Bowls keep their colours in both.
+    color_augment_mode: str = "permute"
     # Value stage only: the share of the scene-instruction texts re-phrased, at each step, with a random train
     # phrasing of the same instruction (labels kept). Each dataset episode phrases each instruction once, so without
     # it the wording of the 16 texts is fixed per scene and can stand in for the colour words.
@@ -147,6 +156,9 @@ class PipelineConfig:
             raise PipelineError(f"color_augment must be in [0, 1], got {self.color_augment!r}")
         if not isinstance(self.shift_augment, int) or self.shift_augment < 0:
             raise PipelineError(f"shift_augment must be a whole number of pixels >= 0, got {self.shift_augment!r}")
+        if self.color_augment_mode not in COLOR_AUGMENT_MODES:
+            raise PipelineError(f"unknown color_augment_mode {self.color_augment_mode!r}; choose one of "
+                                f"{', '.join(COLOR_AUGMENT_MODES)}")
         if not 0.0 <= self.paraphrase_augment <= 1.0:
             raise PipelineError(f"paraphrase_augment must be in [0, 1], got {self.paraphrase_augment!r}")
 
@@ -243,8 +255,10 @@ def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]],
                      block_seg: bool = False, phrasings: bool = False) -> dict:
     """Copy the chosen episodes of a ``jvf.data.Dataset`` to the default device (with ``block_seg``, also the
     frames' block masks "block_seg" [E, T+1, h, w] u8, which colour augmentation needs; with ``phrasings``, also
-    "text_spec" [E, 16, 3] i32 and "text_table" [4, C, C, P, 384] f32, which paraphrase augmentation needs: see
-    ``phrasing_table``).
+    "text_spec" [E, 16, 3] i32 and "text_table" [4, C, C, P, 384] f32, which paraphrase augmentation needs (see
+    ``phrasing_table``), and "palette" [C'] i32, the colours of the dataset's scene split, plus, where the dataset's
+    texts use train phrasings, "text_phrasing" [E, 16] i32, each text's phrasing index: what palette colour
+    augmentation needs to re-render a text in new colours).
 
     -> {"images" [E, T+1, h, w, 3] u8, "states" [E, T+1, 7], "actions" [E, T, 7], "success" [E, T+1, 16] bool,
         "objects" [E, T+1, 10], "valid" [E] i32, "first_success" [E] i32, "instruction" [E] i32,
@@ -259,9 +273,10 @@ def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]],
         fields += ("block_seg",)
     rows = {k: [] for k in fields}
     texts: list[list[str]] = []
-    instruction, block_colors, bowl_colors = [], [], []
+    instruction, block_colors, bowl_colors, phrasing = [], [], [], []
     for g in episodes:
         ep = ds.episode(int(g))
+        phrasing.append(np.asarray(ep["phrasing"], np.int32))
         for k in rows:
             rows[k].append(np.asarray(ep[k]))
         block_colors.append(np.asarray(ep["block_colors"]))
@@ -280,8 +295,15 @@ def load_device_data(ds, episodes: np.ndarray, text_embed: Callable[[list[str]],
                block_colors=jnp.asarray(np.stack(block_colors), jnp.int32),
                text=jnp.asarray(text))
     if phrasings:
+        from envs.splits import get_split
+
+        split = ds.config.get("split", "train")
         out.update(text_spec=jnp.asarray(text_specs(np.stack(block_colors), np.stack(bowl_colors))),
-                   text_table=jnp.asarray(phrasing_table(text_embed)))
+                   text_table=jnp.asarray(phrasing_table(text_embed)),
+                   palette=jnp.asarray(get_split("train" if split == "heldout_paraphrase" else split).colors,
+                                       jnp.int32))
+        if split != "heldout_paraphrase":  # the texts' phrasing indices are train phrasings
+            out["text_phrasing"] = jnp.asarray(np.stack(phrasing))
     return out
 
 
@@ -417,6 +439,36 @@ def color_augmented(data: dict, key: Array, prob: float) -> dict:
     return dict(data, text=text, color_perm=perm)
 
 
+def palette_color_augmented(data: dict, key: Array, prob: float) -> dict:
+    """This step's view of the device data: each episode, with probability ``prob``, gets three distinct block
+    colours drawn from the split's palette (which may repeat the recorded ones or a bowl's). Success labels stay
+    (they belong to blocks); every text whose spec changes is re-embedded in the phrasing it was recorded in, so it
+    reads exactly as the generator would have written it for the new colours.
+    -> data with "color_new" [E, 3] i32 (colour of each block in this view), "text" [E, 16, 384] and "text_spec"
+    [E, 16, 3] to match; ``frames_at`` repaints the frames."""
+    from envs.tasks import ALL_SPECS, TASK_IDS
+
+    if "block_seg" not in data:
+        raise PipelineError("colour augmentation needs the frames' block masks: load_device_data(..., block_seg=True)")
+    if "text_phrasing" not in data:
+        raise PipelineError("palette colour augmentation needs each text's train phrasing: load_device_data(..., "
+                            "phrasings=True) on a dataset whose texts use train phrasings")
+    E, nb = data["block_colors"].shape
+    k_on, k_col = jax.random.split(key)
+    on = jax.random.uniform(k_on, (E,)) < prob
+    drawn = jax.vmap(lambda k: jax.random.permutation(k, data["palette"])[:nb])(jax.random.split(k_col, E))
+    new = jnp.where(on[:, None], drawn, data["block_colors"]).astype(jnp.int32)  # [E, 3]
+    task, a, b = (jnp.asarray(ALL_SPECS[:, i]) for i in range(3))
+    spec = data["text_spec"]  # [E, 16, 3]
+    a_col = jnp.where(task == TASK_IDS["drawer"], spec[..., 1], new[:, a])
+    b_col = jnp.where(task == TASK_IDS["stack"], new[:, b], spec[..., 2])  # place's b is a bowl: kept
+    new_spec = jnp.stack([spec[..., 0], a_col, b_col], -1)
+    moved = (new_spec != spec).any(-1)  # [E, 16]
+    text = jnp.where(moved[..., None], phrased_texts(dict(data, text_spec=new_spec), data["text_phrasing"]),
+                     data["text"])
+    return dict(data, text=text, text_spec=new_spec, color_new=new)
+
+
 def shift_augmented(data: dict, key: Array, max_shift: int) -> dict:
     """This step's view of the device data: every episode's frames are translated by its own random (dy, dx), each
     uniform in [-max_shift, max_shift] pixels, edges replicated (DrQ-style; the same shift for all frames of the
@@ -449,16 +501,18 @@ def frames_at(data: dict, ep: Array, t: Array) -> Array:
 
 def _recolored_frames(data: dict, ep: Array, t: Array) -> Array:
     frames = data["images"][ep, t]
-    if "color_perm" not in data:
+    if "color_perm" not in data and "color_new" not in data:
         return frames
     from envs.render import recolor_blocks
     from envs.splits import COLOR_RGB
 
     table = jnp.asarray(COLOR_RGB)
-    sig = jnp.asarray(BLOCK_PERMS)[data["color_perm"][ep]]  # [..., 3]
     cols = data["block_colors"][ep]  # [..., 3]
     old = table[cols]  # [..., 3, 3]
-    new = table[jnp.take_along_axis(cols, sig, axis=-1)]  # new_rgb[i] = old_rgb[sigma(i)]
+    if "color_new" in data:  # palette_color_augmented
+        new = table[data["color_new"][ep]]
+    else:  # color_augmented: new_rgb[i] = old_rgb[sigma(i)]
+        new = table[jnp.take_along_axis(cols, jnp.asarray(BLOCK_PERMS)[data["color_perm"][ep]], axis=-1)]
     n = len(frames.shape) - 3  # leading axes
     flat = lambda x: x.reshape((-1,) + x.shape[n:])  # noqa: E731
     out = jax.vmap(recolor_blocks)(flat(frames), flat(data["block_seg"][ep, t]), flat(old), flat(new))
@@ -709,10 +763,14 @@ def value_loss_fn(cfg: PipelineConfig):
 
     def loss_fn(params, batch, key):
         data, enc_params, wm_params = batch["data"], batch["enc"], batch.get("wm")
+        palette = cfg.color_augment > 0 and cfg.color_augment_mode == "palette"
+        if palette:  # before re-phrasing, which then phrases the new colours
+            key, k_aug = jax.random.split(key)
+            data = palette_color_augmented(data, k_aug, cfg.color_augment)
         if cfg.paraphrase_augment > 0:  # before the colour permutation, which moves whole text rows
             key, k_par = jax.random.split(key)
             data = paraphrase_augmented(data, k_par, cfg.paraphrase_augment)
-        if cfg.color_augment > 0:
+        if cfg.color_augment > 0 and not palette:
             key, k_aug = jax.random.split(key)
             data = color_augmented(data, k_aug, cfg.color_augment)
         if cfg.shift_augment > 0:
@@ -1029,7 +1087,9 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
     embed = embedder(text_table)
     print(f"[jvf] loading {len(train_eps)} training episodes of {str(data_dir)!r} onto {jax.devices()[0]}", flush=True)
     data = load_device_data(ds, train_eps, embed, block_seg=cfg.color_augment > 0 and "value" in stages,
-                            phrasings=cfg.paraphrase_augment > 0 and "value" in stages)
+                            phrasings=(cfg.paraphrase_augment > 0 or (cfg.color_augment > 0 and
+                                                                       cfg.color_augment_mode == "palette"))
+                            and "value" in stages)
 
     manifest = _read_manifest(out)
     data_digest = dataset_digest(ds)
@@ -1107,6 +1167,9 @@ def main(argv=None) -> int:
     ap.add_argument("--color-augment", type=float, default=None,
                     help="value stage: share of episodes shown with permuted block colours at each step (needs a "
                          "dataset with block masks; default: the config's)")
+    ap.add_argument("--color-augment-mode", default=None, choices=COLOR_AUGMENT_MODES,
+                    help="permute the scene's block colours, or draw them from the split's palette (default: the "
+                         "config's, permute)")
     ap.add_argument("--shift-augment", type=int, default=None,
                     help="value stage: translate each episode's frames by up to this many pixels at each step "
                          "(default: the config's, 0)")
@@ -1134,6 +1197,8 @@ def main(argv=None) -> int:
             cfg = dataclasses.replace(cfg, value_objective=args.value_objective)
         if args.color_augment is not None:
             cfg = dataclasses.replace(cfg, color_augment=args.color_augment)
+        if args.color_augment_mode is not None:
+            cfg = dataclasses.replace(cfg, color_augment_mode=args.color_augment_mode)
         if args.shift_augment is not None:
             cfg = dataclasses.replace(cfg, shift_augment=args.shift_augment)
         if args.paraphrase_augment is not None:

@@ -243,6 +243,68 @@ def test_frames_at_repaints_the_blocks_of_permuted_episodes():
                                   img.reshape(got.shape))
 
 
+def test_palette_colour_augment_draws_new_colours_and_rerenders_the_texts():
+    """palette_color_augmented against render_text and recolor_blocks' oracle: with p = 1 each episode's blocks take
+    3 distinct palette colours, each text reads as the generator would have written it for them (in the phrasing it
+    was recorded in; bowls and the drawer unchanged), and frames_at paints those colours; with p = 0 nothing moves."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs import language as lang
+    from envs.splits import COLOR_RGB
+    from envs.tasks import ALL_SPECS, TASK_NAMES
+
+    vocab: dict[str, np.ndarray] = {}
+
+    def embed(texts):  # a fake, injective text embedding (no MiniLM needed)
+        return np.stack([vocab.setdefault(t, np.random.default_rng(len(vocab)).normal(size=8).astype(np.float32))
+                         for t in texts])
+
+    rng = np.random.default_rng(3)
+    E, T, hw = 8, 2, 6
+    bcol = np.stack([rng.permutation(6)[:3] for _ in range(E)]).astype(np.int32)
+    wcol = np.stack([rng.permutation(6)[:2] for _ in range(E)]).astype(np.int32)
+    ph = rng.integers(0, 20, size=(E, 16)).astype(np.int32)
+    spec = pipeline.text_specs(bcol, wcol)
+
+    def rendered(cols):  # [E][16] the texts of the scene with block colours cols, phrasings ph
+        return [[lang.render_text(TASK_NAMES[t], cols[e, a], wcol[e, b] if TASK_NAMES[t] == "place" else cols[e, b],
+                                  phrasing=int(ph[e, r])) for r, (t, a, b) in enumerate(ALL_SPECS)] for e in range(E)]
+
+    seg = rng.integers(0, 4, size=(E, T, hw, hw)).astype(np.uint8)
+    shade = rng.uniform(0.4, 1.3, size=(E, T, hw, hw))  # frames shaded like the renderer: clip(albedo * shade)
+    albedo = np.where((seg > 0)[..., None], COLOR_RGB[bcol[np.arange(E)[:, None, None, None],
+                                                           np.maximum(seg.astype(int) - 1, 0)]], 0.5)
+    img = (np.clip(albedo * shade[..., None], 0, 1) * 255 + 0.5).astype(np.uint8)  # [E, T, hw, hw, 3]
+    data = {"images": jnp.asarray(img), "block_seg": jnp.asarray(seg), "block_colors": jnp.asarray(bcol),
+            "text": jnp.asarray(np.stack([embed(row) for row in rendered(bcol)])), "text_spec": jnp.asarray(spec),
+            "text_table": jnp.asarray(pipeline.phrasing_table(embed)), "palette": jnp.arange(6, dtype=jnp.int32)}
+    with pytest.raises(pipeline.PipelineError, match="train phrasing"):
+        pipeline.palette_color_augmented(data, jax.random.key(0), 1.0)
+    data["text_phrasing"] = jnp.asarray(ph)
+    aug = pipeline.palette_color_augmented(data, jax.random.key(1), 1.0)
+    new = np.asarray(aug["color_new"])
+    assert new.shape == (E, 3) and all(len(set(r)) == 3 for r in new) and (new < 6).all()
+    assert (new != bcol).any(1).sum() >= E - 1  # (an unchanged draw is possible, but not for most)
+    by_vec = {v.tobytes(): t for t, v in vocab.items()}
+    got = np.asarray(aug["text"])
+    assert [[by_vec[got[e, r].tobytes()] for r in range(16)] for e in range(E)] == rendered(new)
+    np.testing.assert_array_equal(np.asarray(aug["text_spec"]), pipeline.text_specs(new, wcol))
+    ep, t = np.repeat(np.arange(E), T), np.tile(np.arange(T), E)
+    got = np.asarray(pipeline.frames_at(aug, jnp.asarray(ep), jnp.asarray(t))).reshape(img.shape)
+    new_albedo = np.where((seg > 0)[..., None], COLOR_RGB[new[np.arange(E)[:, None, None, None],
+                                                              np.maximum(seg.astype(int) - 1, 0)]], 0.5)
+    want = (np.clip(new_albedo * shade[..., None], 0, 1) * 255 + 0.5).astype(np.uint8)
+    err = np.abs(got.astype(int) - want.astype(int))
+    assert err.max() <= 6 and err.mean() < 0.5, (err.max(), err.mean())
+    np.testing.assert_array_equal(got[seg == 0], img[seg == 0])
+    none = pipeline.palette_color_augmented(data, jax.random.key(1), 0.0)
+    np.testing.assert_array_equal(np.asarray(none["color_new"]), bcol)
+    np.testing.assert_array_equal(np.asarray(none["text"]), np.asarray(data["text"]))
+    with pytest.raises(pipeline.PipelineError, match="color_augment_mode"):
+        dataclasses.replace(pipeline.get_config("tiny"), color_augment_mode="shuffle")
+
+
 def test_shift_augment_translates_every_frame_of_an_episode_alike():
     """shift_augmented + frames_at against numpy's edge padding: each episode's frames move by its own (dy, dx)."""
     import jax

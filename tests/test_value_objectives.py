@@ -46,6 +46,22 @@ def test_objective_trains_the_value_stage(tiny_run, tmp_path, objective):
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(params))
 
 
+def test_palette_colour_augment_trains_the_value_stage_and_is_recorded(tiny_run, tmp_path):
+    """color_augment_mode="palette" runs through the value stage's loss (the texts re-rendered in new colours inside
+    the jitted step), its losses stay finite, the mode is recorded in the manifest, and an unknown mode is refused."""
+    ds, out, cfg, _ = tiny_run
+    dst = _frozen_copy(out, tmp_path / "drawer")
+    c = dataclasses.replace(cfg, color_augment=1.0, color_augment_mode="palette",
+                            value_train=dataclasses.replace(cfg.value_train, steps=3))
+    man = pipeline.run("drawer", ds, dst, c, stages=["value"], progress=False, command="test")
+    m = man["stages"]["value"]["metrics"]
+    assert m["steps_done"] == 3 and all(np.isfinite(v) for v in m.values()), m
+    assert man["configs"]["fields"]["color_augment_mode"] == "palette"
+    assert man["configs"]["fields"]["color_augment"] == 1.0
+    with pytest.raises(pipeline.PipelineError, match="unknown color_augment_mode 'rainbow'"):
+        dataclasses.replace(cfg, color_augment_mode="rainbow")
+
+
 def test_colour_augment_experiment_trains_each_share_and_refuses_maskless_data(tiny_run, tmp_path, capsys):
     """experiments.color_augment: one value stage per share, the share recorded in each manifest and the JSON rows,
     every variant scored on the same held-out episodes; a dataset without block masks is refused, by the pipeline
