@@ -74,8 +74,13 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--render-chunk", type=int, default=1024)
+    ap.add_argument("--modes", default="state,render,render_only",
+                    help="comma list of what to time: state (state only), render (step and render), render_only")
     ap.add_argument("--out", default=None, help="default: experiments/results/bench_env_<backend>.json")
     args = ap.parse_args(argv)
+    modes = [m for m in args.modes.split(",") if m]
+    if not modes or set(modes) - {"state", "render", "render_only"}:
+        ap.error(f"--modes takes state, render and render_only, got {args.modes!r}")
     backend = jax.default_backend()
     if args.batches is None:
         args.batches = "1,16" if backend == "cpu" else "1024,4096"
@@ -85,15 +90,16 @@ def main(argv=None):
     renderer = Renderer(env, RenderConfig(args.size, args.size))
     rows = []
     for b in (int(x) for x in args.batches.split(",")):
-        for render in (False, True):
+        for render in [m == "render" for m in ("state", "render") if m in modes]:
             print(f"[bench_env] B={b} render={render}: compiling and timing {args.steps} steps", flush=True)
             r = bench(env, renderer, b, args.steps, render, args.render_chunk)
             print(f"[bench_env]   {r['control_steps_per_s']:.0f} control steps/s (compile+first "
                   f"{r['first_call_seconds_incl_compile']} s)", flush=True)
             rows.append(r)
-        r = bench_render(renderer, env, b, 5, args.render_chunk)
-        print(f"[bench_env] B={b} render only: {r['frames_per_s']:.0f} frames/s", flush=True)
-        rows.append(dict(r, kind="render_only"))
+        if "render_only" in modes:
+            r = bench_render(renderer, env, b, 5, args.render_chunk)
+            print(f"[bench_env] B={b} render only: {r['frames_per_s']:.0f} frames/s", flush=True)
+            rows.append(dict(r, kind="render_only"))
         # after every batch size: a run stopped by its time limit keeps the batch sizes it finished
         write_json(args.out, {"provenance": provenance(), "image_size": args.size,
                               "substeps_per_control_step": env.n_substeps, "results": rows})

@@ -156,3 +156,12 @@ def test_language_templates_and_split():
     assert text == "put the red block in the blue bowl"
     with pytest.raises(ValueError, match="known tasks"):
         language.phrasings("fold", "train")
+
+
+def test_bench_env_refuses_unknown_modes(capsys):
+    """experiments.bench_env --modes: an unknown mode is an argparse error (exit 2) before anything compiles."""
+    from experiments import bench_env
+
+    with pytest.raises(SystemExit) as e:
+        bench_env.main(["--modes", "state,teleport", "--out", "/nonexistent/never_written.json"])
+    assert e.value.code == 2 and "--modes takes state, render and render_only" in capsys.readouterr().err
