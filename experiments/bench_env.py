@@ -90,7 +90,7 @@ def main(argv=None):
     renderer = Renderer(env, RenderConfig(args.size, args.size))
     rows = []
     for b in (int(x) for x in args.batches.split(",")):
-        for render in [m == "render" for m in ("state", "render") if m in modes]:
+        for render in [r for r, mode in ((False, "state"), (True, "render")) if mode in modes]:
             print(f"[bench_env] B={b} render={render}: compiling and timing {args.steps} steps", flush=True)
             r = bench(env, renderer, b, args.steps, render, args.render_chunk)
             print(f"[bench_env]   {r['control_steps_per_s']:.0f} control steps/s (compile+first "

@@ -2,27 +2,10 @@
 
 from __future__ import annotations
 
-import datetime
 import json
 import os
-import platform
-import sys
 
-import jax
-
-from jvf import logs
-
-
-def provenance() -> dict:
-    dev = jax.devices()[0]
-    return {
-        "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
-        "git_revision": logs.git_revision() or "unknown",
-        "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "jax": jax.__version__, "python": platform.python_version(),
-        "backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),
-        "num_devices": jax.device_count(), "cpu_count": os.cpu_count(),
-    }
+from jvf.logs import provenance  # noqa: F401  (re-exported: experiments import it from here)
 
 
 def markdown_head(title: str, res: dict) -> list[str]:

@@ -985,13 +985,8 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({"config": m["config"], "counts": m["counts"], "git_revision": m["git_revision"],
                               "verified": not args.no_verify}, indent=1))
         else:
-            import jax  # the loader is numpy; jax only names the device the numbers sit beside
-
             res = bench_loader(args.dir, batch=args.batch, iters=args.iters)
-            res["provenance"] = {"command": "python -m jvf.data " + " ".join(argv), "date_utc": _now(),
-                                 "git_revision": logs.git_revision() or "unknown", "backend": jax.default_backend(),
-                                 "device": getattr(jax.devices()[0], "device_kind", str(jax.devices()[0])),
-                                 "cpu_count": os.cpu_count()}
+            res["provenance"] = logs.provenance("python -m jvf.data " + " ".join(argv))
             text = json.dumps(res, indent=1)
             print(text)
             if args.out:

@@ -450,6 +450,26 @@ def _mcap_version() -> str:
         return "?"
 
 
+def provenance(command: str | None = None) -> dict:
+    """What made a result: the command (default: this process's argv), git revision, UTC date, JAX and Python
+    versions, backend, device kind and counts. Every benchmark and experiment JSON carries one."""
+    import datetime
+    import platform
+    import sys
+
+    import jax
+
+    dev = jax.devices()[0]
+    return {
+        "command": command if command is not None else " ".join([os.path.basename(sys.executable)] + sys.argv),
+        "git_revision": git_revision() or "unknown",
+        "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "jax": jax.__version__, "python": platform.python_version(),
+        "backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),
+        "num_devices": jax.device_count(), "cpu_count": os.cpu_count(),
+    }
+
+
 @functools.lru_cache(maxsize=1)
 def git_revision() -> str | None:
     """The checkout's revision (``git describe --always --dirty --abbrev=40``). ``JVF_GIT_REV``, when set, wins: a

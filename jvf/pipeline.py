@@ -148,6 +148,11 @@ class PipelineConfig:
     heldout_fraction: float = 0.1
     seed: int = 0
 
+    @property
+    def palette_augment(self) -> bool:
+        """Colour augmentation is on and draws palette colours (``palette_color_augmented``)."""
+        return self.color_augment > 0 and self.color_augment_mode == "palette"
+
     def __post_init__(self):
         if self.value_objective not in VALUE_OBJECTIVES:
             raise PipelineError(f"unknown value objective {self.value_objective!r}; choose one of "
@@ -763,14 +768,13 @@ def value_loss_fn(cfg: PipelineConfig):
 
     def loss_fn(params, batch, key):
         data, enc_params, wm_params = batch["data"], batch["enc"], batch.get("wm")
-        palette = cfg.color_augment > 0 and cfg.color_augment_mode == "palette"
-        if palette:  # before re-phrasing, which then phrases the new colours
+        if cfg.palette_augment:  # before re-phrasing, which then phrases the new colours
             key, k_aug = jax.random.split(key)
             data = palette_color_augmented(data, k_aug, cfg.color_augment)
         if cfg.paraphrase_augment > 0:  # before the colour permutation, which moves whole text rows
             key, k_par = jax.random.split(key)
             data = paraphrase_augmented(data, k_par, cfg.paraphrase_augment)
-        if cfg.color_augment > 0 and not palette:
+        if cfg.color_augment > 0 and not cfg.palette_augment:
             key, k_aug = jax.random.split(key)
             data = color_augmented(data, k_aug, cfg.color_augment)
         if cfg.shift_augment > 0:
@@ -1087,9 +1091,7 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
     embed = embedder(text_table)
     print(f"[jvf] loading {len(train_eps)} training episodes of {str(data_dir)!r} onto {jax.devices()[0]}", flush=True)
     data = load_device_data(ds, train_eps, embed, block_seg=cfg.color_augment > 0 and "value" in stages,
-                            phrasings=(cfg.paraphrase_augment > 0 or (cfg.color_augment > 0 and
-                                                                       cfg.color_augment_mode == "palette"))
-                            and "value" in stages)
+                            phrasings=(cfg.paraphrase_augment > 0 or cfg.palette_augment) and "value" in stages)
 
     manifest = _read_manifest(out)
     data_digest = dataset_digest(ds)
