@@ -193,6 +193,11 @@ def load_tokenizer(model_dir: str | Path | None = None):
 
     d = _resolve(model_dir)
     tok = Tokenizer.from_file(str(d / "tokenizer.json"))
+    if not hasattr(tok, "no_padding"):  # tokenizers 1.0 moved encode() to a compiled tokenizer
+        import tokenizers
+
+        raise LanguageModelError(f"tokenizers {tokenizers.__version__} is installed; jvf needs tokenizers>=0.19,<1 "
+                                 f"(pip install 'tokenizers<1', or make install)")
     tok.no_padding()
     tok.enable_truncation(max_length=MAX_SEQ_LEN)
     return tok
