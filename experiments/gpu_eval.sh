@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One-GPU evaluation job for the shipped checkpoints (no training). In this order: DATA_S > 0 times
-# `make data ENV=drawer EPISODES=2000` (64x64) and benchmarks its loader; ENV_S > 0 the env throughput at B = 4096;
+# `make data ENV=drawer EPISODES=2000` (64x64) and benchmarks its loader; ENV_S > 0 the env throughput at the batch
+# sizes ENV_BATCHES (default 4096, comma-separated) in modes ENV_MODES;
 # PLAN_S > 0 the planner latency table at K = 16, 64, 256; SCALE_S > 0 the world-model train step's MFU at wider
 # predictors; then closed-loop success with held-out paraphrases on split train for each env of ENVS (default
 # "drawer pick"; ENVS= skips it), planners PLANNERS (default "select guided"), CL_EPISODES (100) each.
@@ -18,7 +19,7 @@ T=.jvf_text/minilm_table.npz
   --out /tmp/data/drawer2000 --image-size 64 --no-progress && \
   step bench_data 40 python3 -m jvf.data bench /tmp/data/drawer2000 --out "$OUT/bench_data_gpu.json"
 [ "${ENV_S:-0}" -gt 0 ] && step env "$ENV_S" python3 -m experiments.bench_env --batches "${ENV_BATCHES:-4096}" \
-  --steps 20 --modes "${ENV_MODES:-state,render,render_only}" --out "$OUT/bench_env_gpu_${ENV_BATCHES:-4096}.json"
+  --steps 20 --modes "${ENV_MODES:-state,render,render_only}" --out "$OUT/bench_env_gpu_$(echo "${ENV_BATCHES:-4096}" | tr , _).json"
 [ "${PLAN_S:-0}" -gt 0 ] && step plan "$PLAN_S" python3 -m experiments.bench_models --what plan --Ks 16,64,256 --iters 5 \
   --out "$OUT/bench_models_gpu_plan_k256.json"
 [ "${SCALE_S:-0}" -gt 0 ] && step wm_scale "$SCALE_S" python3 -m experiments.bench_models --what wm_scale --iters 5 \
