@@ -50,16 +50,20 @@ def link_agent_dir(ckpt: Path, world_model_dir: Path, dst: Path) -> Path:
 
 def checked_world_model_checkpoint(ckpt: Path, data_dir: str):
     """What an experiment that retrains a checkpoint's world model needs to hold: a manifest and a finished
-    world_model stage, a config that has not changed since, and ``data_dir`` being the dataset it was trained on.
+    world_model stage, and ``data_dir`` being the dataset it was trained on. The config is the one the manifest
+    stores (so step overrides such as ``--wm-steps`` carry over); a manifest without one reads its named config.
     -> (manifest, PipelineConfig, Dataset, dataset digest); ValueError naming what does not hold (DataError for an
     unreadable dataset)."""
     man = pipeline._read_manifest(ckpt)
     if not man or not pipeline.stage_done(ckpt, "world_model"):
         raise ValueError(f"{ckpt} has no manifest or no finished world_model stage")
-    cfg = pipeline.get_config(man["config"])
-    differ = pipeline.config_mismatch(man.get("configs"), cfg)
-    if differ:
-        raise ValueError(f"config {man['config']!r} changed since {ckpt} was trained ({', '.join(differ)})")
+    if man.get("configs") is not None:  # what the stages were trained with, --<stage>-steps overrides included
+        try:
+            cfg = checkpoint.config_from_json(man["configs"], pipeline.PipelineConfig, f"{ckpt} manifest configs")
+        except checkpoint.CheckpointError as e:
+            raise ValueError(str(e)) from None
+    else:
+        cfg = pipeline.get_config(man["config"])
     ds = data_mod.Dataset(data_dir)
     digest = pipeline.dataset_digest(ds)
     if man.get("data_digest") != digest:
