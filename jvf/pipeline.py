@@ -1181,6 +1181,9 @@ def main(argv=None) -> int:
     ap.add_argument("--wm-residual", action="store_true",
                     help="world model predicts z_t + a zero-initialised projection (copy-last at init; "
                          "experiments.wm_residual)")
+    ap.add_argument("--wm-rollout-steps", type=int, default=None,
+                    help="world model: length k of the rollout loss (capped at the training window; default: the "
+                         "config's; experiments.wm_residual --rollout-steps compares several)")
     ap.add_argument("--value-trunk", default=None, choices=value_mod._TRUNKS,
                     help="value trunk: instruction-queried attention pooling, or per-token FiLM with max pooling "
                          "(default: the config's, attention)")
@@ -1209,6 +1212,10 @@ def main(argv=None) -> int:
             cfg = with_value_trunk(cfg, args.value_trunk)
         if args.wm_residual:
             cfg = dataclasses.replace(cfg, wm=dataclasses.replace(cfg.wm, residual=True))
+        if args.wm_rollout_steps is not None:
+            if args.wm_rollout_steps < 1:
+                raise PipelineError(f"--wm-rollout-steps must be >= 1, got {args.wm_rollout_steps}")
+            cfg = dataclasses.replace(cfg, wm=dataclasses.replace(cfg.wm, rollout_steps=args.wm_rollout_steps))
         stages = [s for s in args.stages.split(",") if s]
         try:
             budgets = {k: float(v) for k, v in (item.split("=") for item in args.budget.split(",") if item)}

@@ -67,6 +67,9 @@ def test_pipeline_refuses_wrong_inputs(tiny_run, tmp_path):
         pipeline.get_config("huge")
     assert pipeline.main(["--env", "drawer", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "o"),
                           "--config", "tiny"]) == 2
+    assert pipeline.main(["--env", "drawer", "--data", str(ds), "--out", str(tmp_path / "k"), "--config", "tiny",
+                          "--wm-rollout-steps", "0"]) == 2
+    assert not (tmp_path / "k").exists()
 
 
 def test_corrupt_stage_checkpoint_is_named(tiny_run, tmp_path):
