@@ -4,7 +4,7 @@
     python -m experiments.bench_env --batches 1,16 --steps 5 --out experiments/results/bench_env_cpu.json   # CPU
 
 Each measurement runs a jitted lax.scan of ``steps`` control steps (random actions within bounds) over a vmapped
-batch, after one warm-up call that compiles it. A control step is 0.1 s of simulated time (20 physics substeps).
+batch, after one warm-up call that compiles it. A control step is 0.1 s of simulated time (20 physics substeps of 5 ms by default; --timestep changes it).
 """
 
 from __future__ import annotations
@@ -76,6 +76,8 @@ def main(argv=None):
     ap.add_argument("--render-chunk", type=int, default=1024)
     ap.add_argument("--modes", default="state,render,render_only",
                     help="comma list of what to time: state (state only), render (step and render), render_only")
+    ap.add_argument("--timestep", type=float, default=None,
+                    help="physics step in s (default: the env's 0.005); it must divide the 0.1 s control period")
     ap.add_argument("--out", default=None, help="default: experiments/results/bench_env_<backend>.json")
     args = ap.parse_args(argv)
     modes = [m for m in args.modes.split(",") if m]
@@ -86,7 +88,7 @@ def main(argv=None):
         args.batches = "1,16" if backend == "cpu" else "1024,4096"
     if args.out is None:
         args.out = f"experiments/results/bench_env_{backend}.json"
-    env = envs.make("pick")
+    env = envs.make("pick", **({} if args.timestep is None else {"timestep": args.timestep}))
     renderer = Renderer(env, RenderConfig(args.size, args.size))
     rows = []
     for b in (int(x) for x in args.batches.split(",")):
@@ -102,6 +104,7 @@ def main(argv=None):
             rows.append(dict(r, kind="render_only"))
         # after every batch size: a run stopped by its time limit keeps the batch sizes it finished
         write_json(args.out, {"provenance": provenance(), "image_size": args.size,
+                              "timestep": env.timestep,
                               "substeps_per_control_step": env.n_substeps, "results": rows})
 
 

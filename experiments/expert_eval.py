@@ -58,12 +58,14 @@ def main(argv=None):
     ap.add_argument("--tasks", default=",".join(envs.ENV_NAMES))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--configs", default="nominal,noisy", help="expert noise settings to run")
+    ap.add_argument("--timestep", type=float, default=None,
+                    help="physics step in s (default: the env's 0.005); it must divide the 0.1 s control period")
     ap.add_argument("--out", default="experiments/results/expert_success.json")
     args = ap.parse_args(argv)
     results = {}
     fn = None
     for task in args.tasks.split(","):
-        env = envs.make(task, split=args.split)
+        env = envs.make(task, split=args.split, **({} if args.timestep is None else {"timestep": args.timestep}))
         if fn is None:
             fn = make_rollout(env, max(envs.core.EPISODE_STEPS.values()))
         for label in args.configs.split(","):
@@ -80,6 +82,7 @@ def main(argv=None):
                 "success_rate": k / args.episodes, "wilson95": [lo, hi], "diverged": int(div.sum()),
                 "final_phase_hist": np.bincount(phase, minlength=experts.MAX_PHASES).tolist(),
                 "seconds_incl_compile": round(time.time() - t0, 2), "episode_steps": env.episode_steps,
+                "timestep": env.timestep, "substeps_per_control_step": env.n_substeps,
                 "expert_config": vars(cfg) if hasattr(cfg, "__dict__") else str(cfg),
             }
             print(f"[expert_eval] {task}/{label}: {k}/{args.episodes} = {k / args.episodes:.3f} "
