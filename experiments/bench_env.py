@@ -4,7 +4,8 @@
     python -m experiments.bench_env --batches 1,16 --steps 5 --out experiments/results/bench_env_cpu.json   # CPU
 
 Each measurement runs a jitted lax.scan of ``steps`` control steps (random actions within bounds) over a vmapped
-batch, after one warm-up call that compiles it. A control step is 0.1 s of simulated time (20 physics substeps of 5 ms by default; --timestep changes it).
+batch, after one warm-up call that compiles it. A control step is 0.1 s of simulated time (20 physics substeps of
+5 ms by default; --timestep changes the physics step).
 """
 
 from __future__ import annotations
