@@ -1,0 +1,133 @@
+"""Issue 6: does the instruction embedding carry the colour words the value must ground?
+
+    python -m experiments.text_geometry --text-table .jvf_text/minilm_table.npz \
+        --out experiments/results/text_geometry_minilm.json
+
+The value reads an instruction only through its MiniLM embedding c (mean-pooled, unit norm). On pick it ranks the
+right task first but the wrong colour, and on stack it never ranks a succeeding instruction first. This script asks
+whether c itself separates what the value must separate, with no vision involved. For each task it reports:
+
+* cosine similarities between instructions of the same phrasing that differ only in colours: one colour changed
+  (``a`` or ``b``), and for place/stack the two colours swapped ("the red block on the blue block" against "the blue
+  block on the red block"); against those of the same colours in two different phrasings;
+* colour retrieval across phrasings: for every held-out-paraphrase text, whether its nearest train-phrasing text
+  (cosine) names the same colours, and separately the same (a, b) in the same order;
+* a linear probe (ridge, one-vs-rest over the colour names) fitted on the train phrasings' embeddings and scored on
+  the held-out paraphrases: is colour ``a`` (and ``b``) linearly decodable from c?
+
+Writes the JSON and a markdown table beside it.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from envs import language as env_lang
+from envs.splits import COLOR_NAMES
+from experiments.common import provenance, write_json_and_markdown
+
+COLOR_TASKS = ("pick", "place", "stack")
+
+
+def _texts(task: str, split: str) -> list[tuple[int, int, int, str]]:
+    """(phrasing, a, b, text) for every phrasing of ``split`` and every ordered colour pair a != b."""
+    n = len(COLOR_NAMES)
+    pairs = [(a, a) for a in range(n)] if task == "pick" else [(a, b) for a in range(n) for b in range(n) if a != b]
+    return [(ph, a, b, env_lang.render_text(task, a, b, phrasing=ph, split=split))
+            for ph in range(len(env_lang.phrasings(task, split))) for a, b in pairs]
+
+
+def _ridge_accuracy(x_tr: np.ndarray, y_tr: np.ndarray, x_te: np.ndarray, y_te: np.ndarray, lam: float = 1e-2):
+    """One-vs-rest ridge on centred features: x [M, F], y [M] ints -> accuracy of argmax on the test rows."""
+    mu = x_tr.mean(0)
+    xt, xe = x_tr - mu, x_te - mu
+    onehot = np.eye(len(COLOR_NAMES))[y_tr]                                  # [M, C]
+    w = np.linalg.solve(xt.T @ xt + lam * len(xt) * np.eye(xt.shape[1]), xt.T @ (onehot - onehot.mean(0)))
+    return float(np.mean(np.argmax(xe @ w, axis=1) == y_te))
+
+
+def task_geometry(task: str, embed) -> dict:
+    tr, te = _texts(task, "train"), _texts(task, "heldout_paraphrase")
+    e_tr = embed([t for *_, t in tr])                                        # [M, 384], unit norm
+    e_te = embed([t for *_, t in te])                                        # [M', 384]
+    key_tr = {(ph, a, b): i for i, (ph, a, b, _) in enumerate(tr)}
+    sims = {"other_a": [], "other_b": [], "swapped": [], "same_colours_other_phrasing": []}
+    n_ph = len(env_lang.phrasings(task, "train"))
+    for (ph, a, b), i in key_tr.items():
+        for (ph2, a2, b2), j in key_tr.items():
+            if j <= i:
+                continue
+            s = float(e_tr[i] @ e_tr[j])
+            if ph2 == ph and task == "pick":
+                sims["other_a"].append(s)
+            elif ph2 == ph and a2 == b and b2 == a:
+                sims["swapped"].append(s)
+            elif ph2 == ph and b2 == b and a2 != a:
+                sims["other_a"].append(s)
+            elif ph2 == ph and a2 == a and b2 != b:
+                sims["other_b"].append(s)
+            elif ph2 != ph and (a2, b2) == (a, b):
+                sims["same_colours_other_phrasing"].append(s)
+    nn = np.argmax(e_te @ e_tr.T, axis=1)                                    # nearest train text per held-out text
+    same_set = [{tr[j][1], tr[j][2]} == {a, b} for (_, a, b, _), j in zip(te, nn)]
+    same_order = [(tr[j][1], tr[j][2]) == (a, b) for (_, a, b, _), j in zip(te, nn)]
+    ya_tr, ya_te = np.array([a for _, a, _, _ in tr]), np.array([a for _, a, _, _ in te])
+    out = {"train_texts": len(tr), "heldout_texts": len(te), "train_phrasings": n_ph,
+           "cosine": {k: ({"mean": float(np.mean(v)), "min": float(np.min(v)), "max": float(np.max(v)), "n": len(v)}
+                          if v else None) for k, v in sims.items()},
+           "nn_same_colours": float(np.mean(same_set)), "nn_same_colours_in_order": float(np.mean(same_order)),
+           "probe_a_accuracy": _ridge_accuracy(e_tr, ya_tr, e_te, ya_te)}
+    if task != "pick":
+        yb_tr, yb_te = np.array([b for _, _, b, _ in tr]), np.array([b for _, _, b, _ in te])
+        out["probe_b_accuracy"] = _ridge_accuracy(e_tr, yb_tr, e_te, yb_te)
+    return out
+
+
+def markdown(res: dict) -> str:
+    def c(r, k):
+        v = r["cosine"][k]
+        return f"{v['mean']:.3f}" if v else "-"
+
+    lines = ["# Instruction embeddings: do they separate the colours the value must ground?", "",
+             f"`{res['provenance']['command']}`", "",
+             f"Git revision {res['provenance']['git_revision']}; embeddings from {res['embeddings']}; "
+             f"{len(COLOR_NAMES)} colour names; every ordered colour pair.", "",
+             "Mean cosine similarity of unit-norm MiniLM embeddings, same phrasing unless named; nearest train "
+             "phrasing of each held-out paraphrase; ridge probe of the colour words, fitted on the train phrasings and "
+             "scored on the held-out paraphrases (chance 0.1).", "",
+             "| task | one colour changed (a) | one colour changed (b) | colours swapped | same colours, other "
+             "phrasing | held-out text's nearest train text has the same colours / in order | probe a / b |",
+             "|---|---|---|---|---|---|---|"]
+    for task, r in res["tasks"].items():
+        pb = f" / {r['probe_b_accuracy']:.3f}" if "probe_b_accuracy" in r else ""
+        lines.append(f"| {task} | {c(r, 'other_a')} | {c(r, 'other_b')} | {c(r, 'swapped')} | "
+                     f"{c(r, 'same_colours_other_phrasing')} | {r['nn_same_colours']:.3f} / "
+                     f"{r['nn_same_colours_in_order']:.3f} | {r['probe_a_accuracy']:.3f}{pb} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.text_geometry", description=__doc__.split("\n")[0])
+    ap.add_argument("--text-table", default=None, help="npz from `python -m jvf.language table` (else live MiniLM)")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    from jvf.language import InstructionError, LanguageModelError, embedder
+
+    try:
+        embed = embedder(args.text_table)
+        tasks = {task: task_geometry(task, embed) for task in COLOR_TASKS}
+    except (InstructionError, LanguageModelError) as e:
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        return 2
+    command = "python -m experiments.text_geometry " + " ".join(argv if argv is not None else sys.argv[1:])
+    res = {"provenance": dict(provenance(), command=command),
+           "embeddings": f"text table {args.text_table}" if args.text_table else "live MiniLM",
+           "colours": list(COLOR_NAMES), "tasks": tasks}
+    write_json_and_markdown(args.out, res, markdown(res))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
