@@ -48,6 +48,42 @@ def _ridge_accuracy(x_tr: np.ndarray, y_tr: np.ndarray, x_te: np.ndarray, y_te: 
     return float(np.mean(np.argmax(xe @ w, axis=1) == y_te))
 
 
+def order_pooled_embedder():
+    """texts -> [B, 768] unit vectors: MiniLM's token states (live model) pooled twice, by the mean (the sentence
+    embedding jvf uses) and by the mean weighted with each token's relative position minus 1/2, each part unit norm.
+    Swapping two words flips their share of the second part, so it keeps the word order that mean pooling drops."""
+    import jax
+    import jax.numpy as jnp
+
+    from jvf import language
+
+    enc = language.default_encoder()
+
+    def one(ids, mask):                                                     # [L], [L] -> [768]
+        h = language.token_states(enc.params, ids, mask)                    # [L, 384]
+        m = mask.astype(jnp.float32)                                        # [L]
+        n = jnp.maximum(m.sum(), 1.0)
+        r = jnp.arange(ids.shape[0]) / jnp.maximum(n - 1.0, 1.0) - 0.5      # relative position - 1/2 on real tokens
+        mean = (h * m[:, None]).sum(0) / n                                  # [384]
+        order = (h * (m * r)[:, None]).sum(0) / n                           # [384]
+        unit = lambda v: v / jnp.maximum(jnp.linalg.norm(v), 1e-12)       # noqa: E731
+        return jnp.concatenate([unit(mean), unit(order)]) / jnp.sqrt(2.0)
+
+    fn = jax.jit(jax.vmap(one))
+
+    def embed(texts):
+        ids = enc.tokenize(list(texts))
+        L = max(len(t) for t in ids)
+        tok = np.full((len(ids), L), language.PAD_ID, np.int32)            # [B, L]
+        mask = np.zeros((len(ids), L), np.int32)                            # [B, L]
+        for i, t in enumerate(ids):
+            tok[i, :len(t)], mask[i, :len(t)] = t, 1
+        return np.concatenate([np.asarray(fn(jnp.asarray(tok[i:i + 256]), jnp.asarray(mask[i:i + 256])))
+                               for i in range(0, len(ids), 256)]).astype(np.float32)
+
+    return embed
+
+
 def task_geometry(task: str, embed) -> dict:
     tr, te = _texts(task, "train"), _texts(task, "heldout_paraphrase")
     e_tr = embed([t for *_, t in tr])                                        # [M, 384], unit norm
@@ -111,19 +147,27 @@ def markdown(res: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.text_geometry", description=__doc__.split("\n")[0])
     ap.add_argument("--text-table", default=None, help="npz from `python -m jvf.language table` (else live MiniLM)")
+    ap.add_argument("--pooling", default="mean", choices=("mean", "mean_order"),
+                    help="mean: jvf's sentence embedding (table or live); mean_order: the live model's token states "
+                         "pooled by the mean and by relative position (768-D, see order_pooled_embedder)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     from jvf.language import InstructionError, LanguageModelError, embedder
 
+    if args.pooling == "mean_order" and args.text_table:
+        ap.error("--pooling mean_order runs the live MiniLM; leave out --text-table")
     try:
-        embed = embedder(args.text_table)
+        embed = embedder(args.text_table) if args.pooling == "mean" else order_pooled_embedder()
         tasks = {task: task_geometry(task, embed) for task in COLOR_TASKS}
     except (InstructionError, LanguageModelError) as e:
         print(f"error: {e}", file=sys.stderr, flush=True)
         return 2
     command = "python -m experiments.text_geometry " + " ".join(argv if argv is not None else sys.argv[1:])
     res = {"provenance": dict(provenance(), command=command),
-           "embeddings": f"text table {args.text_table}" if args.text_table else "live MiniLM",
+           "embeddings": (f"text table {args.text_table}" if args.text_table else "live MiniLM") +
+                         (", mean-pooled" if args.pooling == "mean" else
+                          ", token states pooled by the mean and by relative position (768-D)"),
+           "pooling": args.pooling,
            "colours": list(COLOR_NAMES), "tasks": tasks}
     write_json_and_markdown(args.out, res, markdown(res))
     return 0

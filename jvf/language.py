@@ -219,10 +219,10 @@ def _layer(p: Params, x: Array, key_mask: Array) -> Array:
     return nn.layer_norm(p["ln2"], x + f, eps=LN_EPS)
 
 
-def encode_one(params: Params, input_ids: Array, attention_mask: Array) -> Array:
-    """Sentence embedding of one padded sequence: input_ids [L] int, attention_mask [L] (1 real, 0 pad) -> [384].
+def token_states(params: Params, input_ids: Array, attention_mask: Array) -> Array:
+    """MiniLM's last-layer token states of one padded sequence: input_ids [L] int, attention_mask [L] -> [L, 384].
 
-    Not jitted; ``encode_tokens`` is the batched, jitted entry point. L must be at most 512 (position table).
+    Not jitted. ``encode_one`` mean-pools them into the sentence embedding; experiments may pool them otherwise.
     """
     L = input_ids.shape[0]
     with jax.default_matmul_precision("highest"):
@@ -235,7 +235,17 @@ def encode_one(params: Params, input_ids: Array, attention_mask: Array) -> Array
             return _layer(layer_params, h, key_mask), None
 
         x, _ = jax.lax.scan(step, x, params["layers"])  # [L, 384]
-        m = key_mask.astype(jnp.float32)  # [L]
+        return x
+
+
+def encode_one(params: Params, input_ids: Array, attention_mask: Array) -> Array:
+    """Sentence embedding of one padded sequence: input_ids [L] int, attention_mask [L] (1 real, 0 pad) -> [384].
+
+    Not jitted; ``encode_tokens`` is the batched, jitted entry point. L must be at most 512 (position table).
+    """
+    x = token_states(params, input_ids, attention_mask)  # [L, 384]
+    with jax.default_matmul_precision("highest"):
+        m = (attention_mask > 0).astype(jnp.float32)  # [L]
         pooled = (x * m[:, None]).sum(0) / jnp.maximum(m.sum(), 1e-9)  # [384]
         norm = jnp.sqrt(jnp.sum(jnp.square(pooled)))
         return pooled / jnp.maximum(norm, 1e-12)  # [384]

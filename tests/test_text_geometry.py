@@ -40,3 +40,17 @@ def test_unstructured_embeddings_score_near_chance():
     assert r["probe_a_accuracy"] < 0.35 and r["nn_same_colours"] < 0.35  # chance is 1/len(COLOR_NAMES)
     assert abs(r["cosine"]["other_a"]["mean"]) < 0.05
     assert r["heldout_texts"] == len(COLOR_NAMES) * (r["heldout_texts"] // len(COLOR_NAMES))
+
+
+def test_order_pooling_keeps_the_sentence_embedding_and_separates_swapped_colours():
+    """The first half of the order-pooled vector is jvf's sentence embedding (times 1/sqrt 2); the second half tells
+    "the red block on the blue block" from its reverse, which mean pooling barely does."""
+    from jvf import language
+
+    texts = ["stack the red block on the blue block", "stack the blue block on the red block"]
+    v = text_geometry.order_pooled_embedder()(texts)                        # [2, 768]
+    mean = language.embed(texts)                                            # [2, 384]
+    np.testing.assert_allclose(v[:, :384] * np.sqrt(2.0), mean, atol=2e-5)
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-5)
+    assert float(mean[0] @ mean[1]) > 0.98
+    assert float(v[0, 384:] @ v[1, 384:]) * 2.0 < 0.9
