@@ -109,11 +109,15 @@ def task_geometry(task: str, embed) -> dict:
     nn = np.argmax(e_te @ e_tr.T, axis=1)                                    # nearest train text per held-out text
     same_set = [{tr[j][1], tr[j][2]} == {a, b} for (_, a, b, _), j in zip(te, nn)]
     same_order = [(tr[j][1], tr[j][2]) == (a, b) for (_, a, b, _), j in zip(te, nn)]
+    held_phrasings = env_lang.phrasings(task, "heldout_paraphrase")
+    in_order_by_phrasing = {held_phrasings[ph]: float(np.mean([o for (p2, *_), o in zip(te, same_order) if p2 == ph]))
+                            for ph in range(len(held_phrasings))}
     ya_tr, ya_te = np.array([a for _, a, _, _ in tr]), np.array([a for _, a, _, _ in te])
     out = {"train_texts": len(tr), "heldout_texts": len(te), "train_phrasings": n_ph,
            "cosine": {k: ({"mean": float(np.mean(v)), "min": float(np.min(v)), "max": float(np.max(v)), "n": len(v)}
                           if v else None) for k, v in sims.items()},
            "nn_same_colours": float(np.mean(same_set)), "nn_same_colours_in_order": float(np.mean(same_order)),
+           "nn_same_colours_in_order_by_heldout_phrasing": in_order_by_phrasing,
            "probe_a_accuracy": _ridge_accuracy(e_tr, ya_tr, e_te, ya_te)}
     if task != "pick":
         yb_tr, yb_te = np.array([b for _, _, b, _ in tr]), np.array([b for _, _, b, _ in te])
@@ -141,6 +145,12 @@ def markdown(res: dict) -> str:
         lines.append(f"| {task} | {c(r, 'other_a')} | {c(r, 'other_b')} | {c(r, 'swapped')} | "
                      f"{c(r, 'same_colours_other_phrasing')} | {r['nn_same_colours']:.3f} / "
                      f"{r['nn_same_colours_in_order']:.3f} | {r['probe_a_accuracy']:.3f}{pb} |")
+    lines += ["", "Held-out text's nearest train text has the same colours in order, by held-out phrasing:", "",
+              "| task | phrasing | in order |", "|---|---|---|"]
+    for task, r in res["tasks"].items():
+        if task != "pick":
+            lines += [f"| {task} | {ph} | {v:.3f} |"
+                      for ph, v in r["nn_same_colours_in_order_by_heldout_phrasing"].items()]
     return "\n".join(lines) + "\n"
 
 

@@ -31,6 +31,8 @@ def test_colour_words_are_found_in_a_bag_of_words_but_their_order_is_not():
     assert r["probe_a_accuracy"] < 0.75                   # which colour is "a" is not decodable from the set alone
     assert r["nn_same_colours"] > 0.9                     # but the set of colours is
     assert 0.3 < r["nn_same_colours_in_order"] < 0.7      # and the order is a coin flip
+    by_phrasing = r["nn_same_colours_in_order_by_heldout_phrasing"]
+    assert len(by_phrasing) >= 6 and all(0.0 <= v <= 1.0 for v in by_phrasing.values())
     p = text_geometry.task_geometry("pick", _bag_of_words_embed)
     assert p["probe_a_accuracy"] == 1.0 and p["nn_same_colours_in_order"] == 1.0
 
