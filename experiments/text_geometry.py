@@ -88,24 +88,20 @@ def task_geometry(task: str, embed) -> dict:
     tr, te = _texts(task, "train"), _texts(task, "heldout_paraphrase")
     e_tr = embed([t for *_, t in tr])                                        # [M, 384], unit norm
     e_te = embed([t for *_, t in te])                                        # [M', 384]
-    key_tr = {(ph, a, b): i for i, (ph, a, b, _) in enumerate(tr)}
-    sims = {"other_a": [], "other_b": [], "swapped": [], "same_colours_other_phrasing": []}
+    ph_, a_, b_ = (np.array([r[k] for r in tr]) for k in range(3))        # [M] each
+    eq = lambda v, w: v[:, None] == w[None, :]                               # noqa: E731  [M, M]
+    once = np.triu(np.ones((len(tr), len(tr)), bool), k=1)                  # [M, M] each unordered pair once
+    pair = once & eq(ph_, ph_)                                               # ... of the same phrasing
+    if task == "pick":
+        masks = {"other_a": pair}
+    else:  # a != b in every text, so these three are disjoint
+        masks = {"other_a": pair & eq(b_, b_) & ~eq(a_, a_), "other_b": pair & eq(a_, a_) & ~eq(b_, b_),
+                 "swapped": pair & eq(b_, a_) & eq(a_, b_)}
+    masks["same_colours_other_phrasing"] = once & ~eq(ph_, ph_) & eq(a_, a_) & eq(b_, b_)
+    gram = e_tr @ e_tr.T                                                     # [M, M] cosines
+    sims = {k: gram[masks[k]] if k in masks else np.zeros(0) for k in
+            ("other_a", "other_b", "swapped", "same_colours_other_phrasing")}
     n_ph = len(env_lang.phrasings(task, "train"))
-    for (ph, a, b), i in key_tr.items():
-        for (ph2, a2, b2), j in key_tr.items():
-            if j <= i:
-                continue
-            s = float(e_tr[i] @ e_tr[j])
-            if ph2 == ph and task == "pick":
-                sims["other_a"].append(s)
-            elif ph2 == ph and a2 == b and b2 == a:
-                sims["swapped"].append(s)
-            elif ph2 == ph and b2 == b and a2 != a:
-                sims["other_a"].append(s)
-            elif ph2 == ph and a2 == a and b2 != b:
-                sims["other_b"].append(s)
-            elif ph2 != ph and (a2, b2) == (a, b):
-                sims["same_colours_other_phrasing"].append(s)
     nn = np.argmax(e_te @ e_tr.T, axis=1)                                    # nearest train text per held-out text
     same_set = [{tr[j][1], tr[j][2]} == {a, b} for (_, a, b, _), j in zip(te, nn)]
     same_order = [(tr[j][1], tr[j][2]) == (a, b) for (_, a, b, _), j in zip(te, nn)]
@@ -115,7 +111,7 @@ def task_geometry(task: str, embed) -> dict:
     ya_tr, ya_te = np.array([a for _, a, _, _ in tr]), np.array([a for _, a, _, _ in te])
     out = {"train_texts": len(tr), "heldout_texts": len(te), "train_phrasings": n_ph,
            "cosine": {k: ({"mean": float(np.mean(v)), "min": float(np.min(v)), "max": float(np.max(v)), "n": len(v)}
-                          if v else None) for k, v in sims.items()},
+                          if len(v) else None) for k, v in sims.items()},
            "nn_same_colours": float(np.mean(same_set)), "nn_same_colours_in_order": float(np.mean(same_order)),
            "nn_same_colours_in_order_by_heldout_phrasing": in_order_by_phrasing,
            "probe_a_accuracy": _ridge_accuracy(e_tr, ya_tr, e_te, ya_te)}
