@@ -152,25 +152,29 @@ class Texts:
 
     def __init__(self, embed, colors=TRAIN_COLORS):
         self.texts, self._key, self.phrasing = [], {}, []  # phrasing: each text's index in its split's list
+        C = len(COLOR_NAMES)
+        self._rows = {}  # (split, task) -> int [P, C, C]: the text row of (phrasing, colour a, colour b), -1 if none
         for split in ("train", "heldout_paraphrase"):
             for task in TASK_NAMES:
-                for ph in range(len(env_lang.phrasings(task, split))):
+                P = len(env_lang.phrasings(task, split))
+                rows = self._rows[(split, task)] = np.full((P, C, C), -1, np.int64)
+                for ph in range(P):
                     for ca in colors:
                         for cb in colors:
                             t = env_lang.render_text(task, ca, cb, phrasing=ph, split=split)
-                            self._key[(split, task, ph, int(ca), int(cb))] = len(self.texts)
+                            self._key[(split, task, ph, int(ca), int(cb))] = rows[ph, ca, cb] = len(self.texts)
                             self.texts.append(t)
                             self.phrasing.append(ph)
         self.vecs = np.asarray(embed(self.texts), np.float32)  # [T, text_dim]
 
     def index(self, cols: np.ndarray, split: str, rng: np.random.Generator) -> np.ndarray:
-        n = len(cols)
-        out = np.zeros((n, NUM_INSTRUCTIONS), np.int64)
+        out = np.zeros((len(cols), NUM_INSTRUCTIONS), np.int64)  # [n, 16]
         for j, spec in enumerate(ALL_SPECS):
-            task = TASK_NAMES[spec[0]]
-            ph = rng.integers(len(env_lang.phrasings(task, split)), size=n)
-            for k in range(n):
-                out[k, j] = self._key[(split, task, int(ph[k]), int(cols[k, j, 0]), int(cols[k, j, 1]))]
+            rows = self._rows[(split, TASK_NAMES[spec[0]])]  # [P, C, C]
+            ph = rng.integers(len(rows), size=len(cols))  # [n]
+            out[:, j] = rows[ph, cols[:, j, 0], cols[:, j, 1]]
+        if (out < 0).any():
+            raise ValueError("a colour outside the palette these texts were built for")
         return out
 
 
@@ -185,7 +189,6 @@ def spec_vectors(tx: Texts) -> np.ndarray:
         if tid >= 2:
             v[i, 4 + len(COLOR_NAMES) + cb] = 1.0
     return v / np.linalg.norm(v, axis=1, keepdims=True)
-
 
 
 def embedder_for(pooling: str, text_table: str | None):
