@@ -107,7 +107,9 @@ class _Core:
         return sc, spec
 
     # ---- reset / step -----------------------------------------------------------------------------------------
-    def _reset(self, p, rng) -> State:
+    def _reset(self, p, rng, full: bool = True) -> State:
+        """``full`` False: positions only (kinematics and cameras, no dynamics), for posing scenes without simulating
+        them (``experiments.synth_scenes``); contacts, forces and accelerations are then left at zero."""
         k_scene, k_arm = jax.random.split(rng)
         sc, spec = self._sample_scene(p, k_scene)
         d = mjx.make_data(self.mx)
@@ -125,7 +127,7 @@ class _Core:
         mocap = d.mocap_pos.at[self.bowl_mocap, :2].set(sc["bowl_xy"]).at[self.bowl_mocap, 2].set(0.0)
         ctrl = jnp.concatenate([arm, jnp.full((2,), scene.FINGER_OPEN, jnp.float32)])
         d = d.replace(qpos=qpos, mocap_pos=mocap, ctrl=ctrl)
-        d = mjx.forward(self.mx, d)
+        d = mjx.forward(self.mx, d) if full else mjx.camlight(self.mx, mjx.kinematics(self.mx, d))
         info = {
             "scene": sc, "spec": spec.astype(jnp.int32), "grip_target": jnp.ones((), jnp.float32),
             "step": jnp.zeros((), jnp.int32), "episode_steps": p["episode_steps"],

@@ -203,19 +203,18 @@ def embedder_for(pooling: str, text_table: str | None):
     return order_pooled_embedder()
 
 
-def train_and_score(z_tr, y_tr, cols_tr, z_te, y_te, cols_te, own_te, vecs, tx: Texts, *, steps: int, batch: int,
-                    listwise: float, seed: int, width: int = 64, log=print) -> dict:
-    """Train one value ensemble on (z_tr, all 16 instructions phrased with train phrasings) and score it on the
-    test states under held-out and train phrasings. -> metrics by phrasing split."""
+def train_value(z_tr, y_tr, cols_tr, vecs, tx: Texts, *, steps: int, batch: int, listwise: float, seed: int,
+                width: int = 64, log=print, tag: str = "oracle_value"):
+    """Train one value ensemble on (z_tr [n, N, D], all 16 instructions of each state phrased with random train
+    phrasings, labels y_tr [n, 16]). -> (params, vcfg)."""
     import jax
     import jax.numpy as jnp
 
     from jvf import train as train_mod
     from jvf import value as value_mod
-    from jvf.evaluate import auc
 
-    vcfg = value_mod.ValueConfig(num_tokens=NUM_TOKENS, token_dim=TOKEN_DIM, text_dim=vecs.shape[1], horizon=1,
-                                 td_horizon=1, width=width, heads=4, num_queries=2, head_hidden=2 * width,
+    vcfg = value_mod.ValueConfig(num_tokens=int(z_tr.shape[1]), token_dim=int(z_tr.shape[2]), text_dim=vecs.shape[1],
+                                 horizon=1, td_horizon=1, width=width, heads=4, num_queries=2, head_hidden=2 * width,
                                  action_embed=4, ensemble_size=3)
     ocfg = train_mod.OptimConfig(lr=1e-3, warmup_steps=min(100, steps // 10), decay_steps=steps)
     opt = train_mod.make_optimizer(ocfg)
@@ -244,47 +243,74 @@ def train_and_score(z_tr, y_tr, cols_tr, z_te, y_te, cols_te, own_te, vecs, tx: 
              "y": jnp.asarray(y_tr[idx].astype(np.float32))}
         state, met = step(state, b)
         if i == 0 or (i + 1) % max(steps // 5, 1) == 0:
-            log(f"[oracle_value]   step {i + 1}/{steps} loss {float(met['loss']):.4f} ({time.time() - t0:.0f} s)")
-    params = state.params
+            log(f"[{tag}]   step {i + 1}/{steps} loss {float(met['loss']):.4f} ({time.time() - t0:.0f} s)")
+    return state.params, vcfg
+
+
+def score_all(params, vcfg, z: np.ndarray, ti: np.ndarray, vecs: np.ndarray, chunk: int = 512) -> np.ndarray:
+    """z [n, N, D], ti [n, 16] text rows of vecs -> [n, 16] ensemble-mean V logits (jvf.value.score)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jvf import value as value_mod
+
+    table = jnp.asarray(vecs)
     score = jax.jit(jax.vmap(lambda z, cs: jax.vmap(lambda c: value_mod.score(params, vcfg, z, c))(cs)))
+    return np.concatenate([np.asarray(score(jnp.asarray(z[i:i + chunk]), table[jnp.asarray(ti[i:i + chunk])]))
+                           for i in range(0, len(z), chunk)])
+
+
+def instruction_metrics(s: np.ndarray, y: np.ndarray, own: np.ndarray, ti: np.ndarray, tx: Texts, split: str) -> dict:
+    """Scores s [n, 16], labels y [n, 16], own [n] (spec row, -1 for none), ti [n, 16] the text rows scored ->
+    {"auc", "tasks": {task: own-first metrics over the states where the own instruction succeeds}}."""
+    from jvf.evaluate import auc
+
     task = ALL_SPECS[:, 0]
+    res = {"auc": auc(s, y)}
+    has = own >= 0
+    own_ok = np.zeros(len(own), bool)
+    own_ok[has] = y[np.nonzero(has)[0], own[has]]
+    per_task = {}
+    for tid, name in enumerate(TASK_NAMES):
+        sel = own_ok & (task[np.maximum(own, 0)] == tid)
+        if not sel.any():
+            continue
+        top = s[sel].argmax(1)
+        o = own[sel]
+        miss = top != o
+        yy = y[sel]  # [m, 16]
+        ss = s[sel]
+        own_s = ss[np.arange(len(o)), o]
+        beats = own_s > np.where(yy, -np.inf, ss).max(1)  # above every instruction that fails there
+        d = {"success_states": int(sel.sum()), "own_ranks_first": float((~miss).mean()),
+             "top_is_a_success": float(yy[np.arange(len(top)), top].mean()),
+             "own_beats_every_failing": float(beats.mean()),
+             "auc_task": auc(s[:, task == tid], y[:, task == tid]),
+             "misses_same_task_other_object": float((task[top[miss]] == tid).mean()) if miss.any() else None}
+        if name in ("place", "stack"):  # by the phrasing of the own instruction (which may name b first)
+            ph = np.asarray(tx.phrasing)[ti[np.nonzero(sel)[0], o]]
+            d["own_ranks_first_by_phrasing"] = {
+                env_lang.phrasings(name, split)[k]: round(float((~miss[ph == k]).mean()), 3)
+                for k in sorted(set(ph.tolist()))}
+        if name == "stack" and miss.any():  # the reversed instruction: (3, b, a)
+            rev = np.array([_spec_row(3, ALL_SPECS[k, 2], ALL_SPECS[k, 1]) for k in o[miss]])
+            d["misses_reversed"] = float((top[miss] == rev).mean())
+        per_task[name] = d
+    res["tasks"] = per_task
+    return res
+
+
+def train_and_score(z_tr, y_tr, cols_tr, z_te, y_te, cols_te, own_te, vecs, tx: Texts, *, steps: int, batch: int,
+                    listwise: float, seed: int, width: int = 64, log=print) -> dict:
+    """Train one value ensemble on (z_tr, all 16 instructions phrased with train phrasings) and score it on the
+    test states under held-out and train phrasings. -> metrics by phrasing split."""
+    t0 = time.time()
+    params, vcfg = train_value(z_tr, y_tr, cols_tr, vecs, tx, steps=steps, batch=batch, listwise=listwise,
+                               seed=seed, width=width, log=log)
     out = {}
     for split in ("heldout_paraphrase", "train"):
         ti = tx.index(cols_te, split, np.random.default_rng(seed + 7))
-        s = np.concatenate([np.asarray(score(jnp.asarray(z_te[i:i + 512]), table[jnp.asarray(ti[i:i + 512])]))
-                            for i in range(0, len(z_te), 512)])  # [n, 16]
-        res = {"auc": auc(s, y_te)}
-        has = own_te >= 0
-        own_ok = np.zeros(len(own_te), bool)
-        own_ok[has] = y_te[np.nonzero(has)[0], own_te[has]]
-        per_task = {}
-        for tid, name in enumerate(TASK_NAMES):
-            sel = own_ok & (task[np.maximum(own_te, 0)] == tid)
-            if not sel.any():
-                continue
-            top = s[sel].argmax(1)
-            own = own_te[sel]
-            miss = top != own
-            yy = y_te[sel]  # [m, 16]
-            ss = s[sel]
-            own_s = ss[np.arange(len(own)), own]
-            beats = own_s > np.where(yy, -np.inf, ss).max(1)  # above every instruction that fails there
-            d = {"success_states": int(sel.sum()), "own_ranks_first": float((~miss).mean()),
-                 "top_is_a_success": float(yy[np.arange(len(top)), top].mean()),
-                 "own_beats_every_failing": float(beats.mean()),
-                 "auc_task": auc(s[:, task == tid], y_te[:, task == tid]),
-                 "misses_same_task_other_object": float((task[top[miss]] == tid).mean()) if miss.any() else None}
-            if name in ("place", "stack"):  # by the phrasing of the own instruction (which may name b first)
-                ph = np.asarray(tx.phrasing)[ti[np.nonzero(sel)[0], own]]
-                d["own_ranks_first_by_phrasing"] = {
-                    env_lang.phrasings(name, split)[k]: round(float((~miss[ph == k]).mean()), 3)
-                    for k in sorted(set(ph.tolist()))}
-            if name == "stack" and miss.any():  # the reversed instruction: (3, b, a)
-                rev = np.array([_spec_row(3, ALL_SPECS[o, 2], ALL_SPECS[o, 1]) for o in own[miss]])
-                d["misses_reversed"] = float((top[miss] == rev).mean())
-            per_task[name] = d
-        res["tasks"] = per_task
-        out[split] = res
+        out[split] = instruction_metrics(score_all(params, vcfg, z_te, ti, vecs), y_te, own_te, ti, tx, split)
     out["train_seconds"] = round(time.time() - t0, 1)
     return out
 

@@ -1,0 +1,474 @@
+"""Rendered synthetic scenes: thousands of layouts in success and near-miss configurations, labelled by the envs.
+
+The pick value ranks its own instruction first in about 0.46 of success states with 921 expert scenes, and every
+miss names another block of the scene (README, "921 scenes instead of 43"). With perfect vision the same value
+grounds pick (``experiments.oracle_value``), and one frame shows which block is held (``experiments.color_probe``).
+An expert episode gives one layout, and the label of every success state in it is the same, so a dataset of E
+episodes teaches the colour detector from E layouts. This module makes layouts cheap: it poses a freshly reset scene
+(the env's own ``reset``: palette, cells, lighting of the split) kinematically, without simulating, in one of six
+modes, renders it with the env's renderer and labels it with ``env.success_all`` (the envs' predicate, as
+``jvf.data`` relabels):
+
+    rest    the arm somewhere above the table, fingers open to a random width; nothing achieved
+    grasp   block a between the closed fingers but still on the table (a pick near miss: below 5 cm)
+    pick    block a held between the fingers 6-18 cm up, above its own cell
+    carry   block a held up over bowl j or over block b (a pick success; a near miss for place and stack)
+    place   block a released in bowl j, the open hand above it
+    stack   block a released on block b, the open hand above it
+
+The arm is posed by iterating the env's damped-least-squares IK (``_Core._ik``) on forward kinematics, so the pad
+midpoint lands where the mode puts the block. Only kinematics runs (no contacts or dynamics: the frame and the
+predicate need positions alone, and velocities are zero). Everything is one jitted, vmapped program over keys.
+
+Two questions, one subcommand each:
+
+``probe``: can a ridge probe read each block's position (keyed by its colour, as ``jvf.evaluate.blocks_by_color``)
+from the frozen encoder's tokens once it has thousands of layouts instead of 32? Trained against random-init encoder,
+fitted on ``--fit-scenes`` (a list: the curve over layouts) and scored on ``--test-scenes`` fresh ones.
+
+``value``: train the value ensemble (``experiments.oracle_value.train_and_score``: BCE over all 16 instructions
+plus the listwise loss, train phrasings) on the frozen encoder's latents of N synthetic scenes, then score it on
+fresh synthetic scenes and on the success states of real expert episodes (``--eval-data``, a dataset no stage saw),
+both with held-out paraphrases. The real-episode score is the issue's "own instruction first".
+
+    python -m experiments.synth_scenes probe --ckpt checkpoints/pick --fit-scenes 256,1024,4096 \\
+        --out experiments/results/synth_probe_pick_cpu.json
+    python -m experiments.synth_scenes value --ckpt checkpoints/pick --scenes 4096 --eval-data DATA \\
+        --text-table .jvf_text/minilm_table.npz --out experiments/results/synth_value_pick_cpu.json
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+MODES = ("rest", "grasp", "pick", "carry", "place", "stack")
+IK_ITERS = 4
+GRIP_HELD = 0.5  # per-finger slide 0.02 m: the pads touch a 4 cm block
+
+
+def make_generator(env, image_size: int, camera: str, mode_probs=None):
+    """-> jitted f(keys [n]) -> dict of [n, ...]: "image" uint8 [H, W, 3], "success" bool [16], "mode" int32,
+    "own" int32 (the mode's spec row, -1 for rest and grasp), "block_pos" [3, 3], "bowl_pos" [2, 3], "ee" [3],
+    "pad_mid" [3], "hand_err" [] (m, the IK's miss), "block_color" [3], "bowl_color" [2], "grip" []."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    from envs import scene, tasks
+    from envs.render import Renderer, RenderConfig
+
+    core = env.core
+    renderer = Renderer(env, RenderConfig(image_size, image_size, camera))
+    probs = jnp.asarray(np.full(len(MODES), 1.0 / len(MODES)) if mode_probs is None else mode_probs, jnp.float32)
+    specs = jnp.asarray(tasks.ALL_SPECS)
+    half = scene.BLOCK_HALF
+
+    def spec_row(task, a, b):  # -> int32 [] row of ALL_SPECS
+        hit = (specs[:, 0] == task) & (specs[:, 1] == a) & (specs[:, 2] == b)
+        return jnp.argmax(hit).astype(jnp.int32)
+
+    def pose_arm(d, target, rot):
+        """IK iterations on kinematics until the pad midpoint is at target [3]."""
+        def body(qpos, _):  # carries qpos only, not the whole Data
+            dk = mjx.com_pos(core.mx, mjx.kinematics(core.mx, d.replace(qpos=qpos)))
+            pad_mid = dk.geom_xpos[core.pads].mean(0)
+            ee_target = target + (dk.site_xpos[core.ee_site] - pad_mid)
+            return qpos.at[core.arm_q].set(core._ik(dk, ee_target, rot)), None
+
+        qpos, _ = jax.lax.scan(body, d.qpos, None, length=IK_ITERS)
+        return mjx.kinematics(core.mx, d.replace(qpos=qpos))
+
+    def one(key):
+        k_reset, k_mode, k_ab, k_j, k_xy, k_z, k_free, k_grip, k_side = jax.random.split(key, 9)
+        state = core._reset(env.params, k_reset, full=False)  # the env's scene sampling, kinematics only
+        d = state.pipeline_state
+        rot = d.site_xmat[core.ee_site]  # the home pose's top-down orientation
+        obj = core.object_state(d)
+        blocks, bowls = obj.block_pos, obj.bowl_pos  # [3, 3], [2, 3]
+        mode = jax.random.choice(k_mode, len(MODES), p=probs).astype(jnp.int32)
+        ab = jax.random.permutation(k_ab, 3)
+        a, b = ab[0], ab[1]
+        j = jax.random.randint(k_j, (), 0, 2)
+        jit = jax.random.uniform(k_xy, (2,), minval=-0.008, maxval=0.008)
+        up = jax.random.uniform(k_z, (), minval=0.06, maxval=0.18)
+        over = jnp.where(jax.random.bernoulli(k_side), bowls[j, :2], blocks[b, :2])
+        free = jnp.stack([jax.random.uniform(k_free, (), minval=0.3, maxval=0.5),
+                          jax.random.uniform(jax.random.fold_in(k_free, 1), (), minval=-0.22, maxval=0.22),
+                          jax.random.uniform(jax.random.fold_in(k_free, 2), (), minval=0.12, maxval=0.3)])
+        r = jax.random.uniform(jax.random.fold_in(k_xy, 1), (), minval=0.0, maxval=scene.BOWL_RADIUS - 0.02)
+        th = jax.random.uniform(jax.random.fold_in(k_xy, 2), (), minval=0.0, maxval=2 * np.pi)
+        in_bowl = jnp.concatenate([bowls[j, :2] + r * jnp.stack([jnp.cos(th), jnp.sin(th)]), jnp.array([half + 0.004])])
+        on_block = jnp.concatenate([blocks[b, :2] + jit, jnp.array([3 * half])])
+        held_xyz = jnp.select(
+            [mode == 1, mode == 2, mode == 3],
+            [blocks[a], jnp.concatenate([blocks[a, :2] + jit, (half + up)[None]]),
+             jnp.concatenate([over + jit, (half + up)[None]])], blocks[a])
+        released_xyz = jnp.where(mode == 4, in_bowl, on_block)  # [3]
+        new_a = jnp.select([mode == 0, mode <= 3], [blocks[a], held_xyz], released_xyz)
+        hand = jnp.select([mode == 0, mode <= 3], [free, held_xyz],
+                          released_xyz + jnp.array([0.0, 0.0, 0.08]) + jnp.array([0.0, 0.0, 0.07]) * up / 0.18)
+        holding = (mode >= 1) & (mode <= 3)
+        grip = jnp.where(holding, GRIP_HELD, jax.random.uniform(k_grip, (), minval=0.8, maxval=1.0))
+        qpos = d.qpos.at[core.finger_q].set(grip * scene.FINGER_OPEN)
+        d = pose_arm(d.replace(qpos=qpos), hand, rot)
+        pad_mid = d.geom_xpos[core.pads].mean(0)
+        hand_err = jnp.linalg.norm(pad_mid - hand)  # how far IK left the pads from where the mode wanted them
+        new_a = jnp.where(holding, pad_mid, new_a)  # exactly between the pads
+        qpos = jax.lax.dynamic_update_slice(d.qpos, new_a, (jnp.asarray(core.block_q)[a],))  # block a's xyz
+        d = mjx.camlight(core.mx, mjx.kinematics(core.mx, d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel))))
+        state = state.replace(pipeline_state=d, obs=core.obs(d))
+        o = core.object_state(d)
+        own = jnp.select([mode == 0, mode == 1, mode <= 3, mode == 4], [-1, -1, spec_row(1, a, 0), spec_row(2, a, j)],
+                         spec_row(3, a, b))
+        return {"image": renderer.render(state), "success": tasks.success_all(o), "mode": mode, "own": own,
+                "block_pos": o.block_pos, "bowl_pos": o.bowl_pos, "ee": state.obs[:3], "grip": o.grip,
+                "pad_mid": o.pad_mid, "hand_err": hand_err,
+                "block_color": state.info["scene"]["block_color"], "bowl_color": state.info["scene"]["bowl_color"]}
+
+    return jax.jit(jax.vmap(one))
+
+
+def generate(env_name: str, split: str, n: int, seed: int, *, image_size: int, camera: str, chunk: int = 256,
+             cache_dir: str | None = None, log=print) -> dict:
+    """n scenes -> numpy dict (see make_generator), generated in chunks of one compiled program. With cache_dir the
+    scenes are kept in (and read back from) an .npz named by every argument that changes them, written atomically."""
+    import os
+
+    import jax
+
+    path = None
+    if cache_dir:
+        path = os.path.join(cache_dir, f"synth_{env_name}_{split}_n{n}_seed{seed}_{image_size}px_{camera}"
+                                       f"_ik{IK_ITERS}_chunk{chunk}.npz")
+        if os.path.exists(path):
+            with np.load(path) as z:
+                log(f"[synth] {n} scenes read from {path}")
+                return {k: z[k] for k in z.files}
+
+    import envs
+
+    env = envs.make(env_name, split=split)
+    gen = make_generator(env, image_size, camera)
+    keys = jax.random.split(jax.random.key(seed), n)
+    parts, t0 = [], time.time()
+    for i in range(0, n, chunk):
+        k = keys[i:i + chunk]
+        if len(k) < chunk:  # one program: pad the last chunk
+            k = jax.numpy.concatenate([k, keys[:chunk - len(k)]])
+        if i == 0:
+            log(f"[synth] compiling the scene program (chunk {chunk}, {image_size} px, camera {camera}; minutes on a "
+                "CPU unless cached)")
+        parts.append(jax.tree_util.tree_map(np.asarray, gen(k)))
+        log(f"[synth] {min(i + chunk, n)}/{n} scenes ({time.time() - t0:.0f} s)")
+    out = {key: np.concatenate([p[key] for p in parts])[:n] for key in parts[0]}
+    own = out["own"]
+    has = own >= 0
+    bad = ~out["success"][np.nonzero(has)[0], own[has]]
+    if bad.any():  # the pose must meet its own instruction by the envs' predicate (a check that can fail)
+        raise RuntimeError(f"{int(bad.sum())} of {int(has.sum())} posed scenes fail their own instruction")
+    if path:
+        os.makedirs(cache_dir, exist_ok=True)
+        tmp = path + ".tmp.npz"
+        np.savez(tmp, **out)
+        os.replace(tmp, path)
+    return out
+
+
+def _pooled_pixels(frames: np.ndarray, k: int = 4) -> np.ndarray:
+    """uint8 [n, H, W, 3] -> f32 [n, H/k * W/k * 3]: raw pixels average-pooled k x k (768 features at 64 px)."""
+    f = frames.astype(np.float32) / 255.0
+    n, H, W, C = f.shape
+    return f.reshape(n, H // k, k, W // k, k, C).mean((2, 4)).reshape(n, -1)
+
+
+def pixel_tokens(frames: np.ndarray, patch: int = 16) -> np.ndarray:
+    """uint8 [n, H, W, 3] -> f32 [n, (H/patch) (W/patch), patch * patch * 3]: the raw patches as tokens, scaled to
+    [-1, 1]. A value on them sees everything one frame shows, with nothing abstracted or lost."""
+    f = frames.astype(np.float32) / 127.5 - 1.0
+    n, H, W, C = f.shape
+    g = H // patch
+    return f.reshape(n, g, patch, g, patch, C).transpose(0, 1, 3, 2, 4, 5).reshape(n, g * g, patch * patch * C)
+
+
+def _by_color(pos: np.ndarray, colors: np.ndarray) -> dict:
+    """pos [n, k, 3], colors [n, k] -> {colour: (present [n], xyz [n, 3])}, as jvf.evaluate.blocks_by_color."""
+    from jvf.evaluate import blocks_by_color
+
+    if pos.shape[1] == 3:
+        return blocks_by_color(np.concatenate([pos.reshape(len(pos), 9), np.zeros((len(pos), 1))], 1), colors)
+    out = {}
+    for c in np.unique(colors):
+        hit = colors == c
+        present = hit.any(1)
+        xyz = np.take_along_axis(pos, hit.argmax(1)[:, None, None], 1)[:, 0]
+        out[int(c)] = (present, np.where(present[:, None], xyz, 0.0))
+    return out
+
+
+def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, seed: int, cache_dir=None,
+          log=print) -> dict:
+    """Ridge probes (jvf.evaluate.ridge_r2_cv, lambda by 4-fold CV over scenes) of ee xyz, each block's xyz by colour
+    and each bowl's xy by colour, on the trained encoder, a random-init one and pooled raw pixels."""
+    import jax
+
+    from envs.splits import COLOR_NAMES
+    from jvf import encoder as enc
+    from jvf import evaluate, pipeline
+
+    enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
+    camera = pipeline.trained_camera(pipeline._read_manifest(pipeline.Path(ckpt))) or "front"
+    env_name = pipeline._read_manifest(pipeline.Path(ckpt)).get("env", "pick")
+    n_fit = max(fit_scenes)
+    fit = generate(env_name, split, n_fit, seed, image_size=ecfg.image_size, camera=camera,
+                   cache_dir=cache_dir, log=log)
+    test = generate(env_name, split, test_scenes, seed + 1, image_size=ecfg.image_size, camera=camera,
+                   cache_dir=cache_dir, log=log)
+    feats = {}
+    for name, p in (("trained encoder", enc_params), ("random-init encoder", enc.init(jax.random.key(seed + 2), ecfg))):
+        log(f"[synth] encoding with the {name}")
+        feats[name] = [evaluate._encode_all(p, ecfg, d["image"]).reshape(len(d["image"]), -1) for d in (fit, test)]
+    feats["pixels, 4x4 pooled"] = [_pooled_pixels(d["image"]) for d in (fit, test)]
+    targets = {}
+    for d in (fit, test):
+        t = {"ee_xyz": d["ee"]}
+        for c, (present, xyz) in _by_color(d["block_pos"], d["block_color"]).items():
+            t[f"block_{COLOR_NAMES[c]}"] = (present, xyz)
+        for c, (present, xyz) in _by_color(d["bowl_pos"], d["bowl_color"]).items():
+            t[f"bowl_{COLOR_NAMES[c]}"] = (present, xyz[:, :2])
+        targets.setdefault("fit", t) if d is fit else targets.setdefault("test", t)
+    res = {"ckpt": ckpt, "env": env_name, "split": split, "camera": camera, "image_size": ecfg.image_size,
+           "test_scenes": test_scenes, "seed": seed, "features": {}}
+    for fname, (x_fit, x_te) in feats.items():
+        rows = {}
+        for n in fit_scenes:
+            r = {}
+            for key, tgt in targets["fit"].items():
+                if key == "ee_xyz":
+                    m_tr, y_tr = np.ones(n, bool), tgt[:n]
+                    m_te, y_te = np.ones(test_scenes, bool), targets["test"][key]
+                else:
+                    if key not in targets["test"]:
+                        continue
+                    m_tr, y_tr = tgt[0][:n], tgt[1][:n]
+                    m_te, y_te = targets["test"][key]
+                if m_tr.sum() < 8 or m_te.sum() < 8:
+                    continue
+                fits = evaluate.ridge_r2_cv(x_fit[:n][m_tr], {"y": y_tr[m_tr]}, np.nonzero(m_tr)[0], x_te[m_te],
+                                            {"y": y_te[m_te]})
+                r2, lam = fits["y"]
+                keep = y_te[m_te].std(0) > 1e-6
+                r[key] = {"r2": float(r2[keep].mean()), "lambda": lam, "fit": int(m_tr.sum()), "test": int(m_te.sum())}
+            blocks = [v["r2"] for k, v in r.items() if k.startswith("block_")]
+            bowls = [v["r2"] for k, v in r.items() if k.startswith("bowl_")]
+            rows[str(n)] = {"ee_xyz": r.get("ee_xyz", {}).get("r2"),
+                            "blocks_xyz_by_color": float(np.mean(blocks)) if blocks else None,
+                            "bowls_xy_by_color": float(np.mean(bowls)) if bowls else None, "per_target": r}
+            log(f"[synth] probe {fname}, {n} scenes: ee {rows[str(n)]['ee_xyz']:.3f}, blocks by colour "
+                f"{rows[str(n)]['blocks_xyz_by_color']:.3f}, bowls by colour {rows[str(n)]['bowls_xy_by_color']:.3f}")
+        res["features"][fname] = {"dim": int(x_fit.shape[1]), "by_fit_scenes": rows}
+    return res
+
+
+def probe_markdown(res: dict) -> str:
+    from experiments.common import markdown_head
+
+    ns = list(next(iter(res["features"].values()))["by_fit_scenes"])
+    lines = markdown_head("Linear probes on rendered synthetic scenes", res) + [
+        f"Checkpoint `{res['ckpt']}` ({res['env']}, camera {res['camera']}, {res['image_size']} px). Ridge, lambda by "
+        f"4-fold CV over scenes, scored on {res['test_scenes']} fresh scenes of split `{res['split']}` (R^2, mean over "
+        "dims and colours). Each scene is a reset layout posed in one of the modes " + ", ".join(MODES) + ".", "",
+        "| features (dim) | fit scenes | ee xyz | blocks xyz by colour | bowls xy by colour |", "|---|---|---|---|---|"]
+    for fname, f in res["features"].items():
+        for n in ns:
+            r = f["by_fit_scenes"][n]
+            lines.append(f"| {fname} ({f['dim']}) | {n} | " + " | ".join(
+                "-" if r[k] is None else f"{r[k]:.3f}" for k in ("ee_xyz", "blocks_xyz_by_color", "bowls_xy_by_color"))
+                + " |")
+    return "\n".join(lines) + "\n"
+
+
+def real_success_states(eval_data: str) -> dict:
+    """Every state t <= valid of every episode of a jvf dataset where the episode's own instruction succeeds ->
+    {"frames" [M, H, W, 3] u8, "success" [M, 16], "own" [M], "block_color" [M, 3], "bowl_color" [M, 2],
+    "ep" [M], "episodes"}."""
+    from jvf import data as data_mod
+
+    ds = data_mod.Dataset(eval_data)
+    parts = {k: [] for k in ("frames", "success", "own", "block_color", "bowl_color", "ep")}
+    for g in range(len(ds)):
+        e = ds.episode(g)
+        v = int(ds.valid_steps[g])
+        succ = np.asarray(e["success"][:v + 1]).astype(bool)  # [t, 16]
+        own = int(e["instruction"])
+        ts = np.nonzero(succ[:, own])[0]
+        if not len(ts):
+            continue
+        parts["frames"].append(np.asarray(e["images"][ts]))
+        parts["success"].append(succ[ts])
+        parts["own"].append(np.full(len(ts), own))
+        parts["block_color"].append(np.repeat(np.asarray(e["block_colors"])[None], len(ts), 0))
+        parts["bowl_color"].append(np.repeat(np.asarray(e["bowl_colors"])[None], len(ts), 0))
+        parts["ep"].append(np.full(len(ts), g))
+    if not parts["frames"]:
+        raise ValueError(f"{eval_data!r} has no success state of an episode's own instruction")
+    out = {k: np.concatenate(v) for k, v in parts.items()}
+    out["episodes"] = len(ds)
+    return out
+
+
+def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | None, text_table: str | None,
+          split: str, steps: int, batch: int, listwise: float, seed: int, tokens: str = "encoder", cache_dir=None,
+          log=print) -> dict:
+    """Train the value (experiments.oracle_value.train_value) on the frozen encoder's latents of synthetic scenes;
+    score it on fresh synthetic scenes and on the success states of the real episodes of eval_data, with held-out
+    paraphrases. The checkpoint's own value stage is scored on the same real states and texts, as the reference."""
+    from experiments import oracle_value as ov
+    from jvf import evaluate, pipeline
+    from jvf.language import embedder
+
+    enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
+    man = pipeline._read_manifest(pipeline.Path(ckpt))
+    camera = pipeline.trained_camera(man) or "front"
+    env_name = man.get("env", "pick")
+    tx = ov.Texts(embedder(text_table))
+    log(f"[synth] {len(tx.texts)} instruction texts embedded")
+    fit = generate(env_name, split, max(scenes), seed, image_size=ecfg.image_size, camera=camera,
+                   cache_dir=cache_dir, log=log)
+    test = generate(env_name, split, test_scenes, seed + 1, image_size=ecfg.image_size, camera=camera,
+                   cache_dir=cache_dir, log=log)
+    if tokens == "encoder":
+        featurize = lambda frames: evaluate._encode_all(enc_params, ecfg, frames)  # noqa: E731  [n, N, D]
+    else:  # "pixels": raw patches of the encoder's patch size
+        featurize = lambda frames: pixel_tokens(frames, ecfg.patch)  # noqa: E731
+    z_fit, z_te = (featurize(d["image"]) for d in (fit, test))
+    cols_fit, cols_te = (ov.instruction_colors(d) for d in (fit, test))
+    real = None
+    if eval_data:
+        real = real_success_states(eval_data)
+        real["z"] = featurize(real["frames"])
+        real["cols"] = ov.instruction_colors(real)
+        real["ti"] = tx.index(real["cols"], "heldout_paraphrase", np.random.default_rng(seed + 11))
+    ti_te = tx.index(cols_te, "heldout_paraphrase", np.random.default_rng(seed + 7))
+    res = {"ckpt": ckpt, "env": env_name, "split": split, "camera": camera, "test_scenes": test_scenes,
+           "eval_data": eval_data, "steps": steps, "batch": batch, "listwise_weight": listwise, "seed": seed,
+           "modes": list(MODES), "tokens": tokens, "token_shape": list(z_fit.shape[1:]), "arms": {}}
+
+    def score_real(params, vcfg) -> dict:
+        s = ov.score_all(params, vcfg, real["z"], real["ti"], tx.vecs)
+        m = ov.instruction_metrics(s, real["success"], real["own"], real["ti"], tx, "heldout_paraphrase")
+        m["episodes"] = int(real["episodes"])
+        m["episodes_with_success"] = int(len(np.unique(real["ep"])))
+        return m
+
+    if real is not None and tokens == "encoder" and pipeline.stage_done(pipeline.Path(ckpt), "value"):
+        v_params, vcfg = pipeline.load_stage(ckpt, "value")
+        res["checkpoint_value_on_real"] = score_real(v_params, vcfg)
+        log("[synth] the checkpoint's own value on the real success states: own first "
+            + ", ".join(f"{k} {v['own_ranks_first']:.3f}" for k, v in res["checkpoint_value_on_real"]["tasks"].items()))
+    for n in scenes:
+        log(f"[synth] value on {n} synthetic scenes: compiling and training ({steps} steps)")
+        params, vcfg = ov.train_value(z_fit[:n], fit["success"][:n], cols_fit[:n], tx.vecs, tx, steps=steps,
+                                      batch=batch, listwise=listwise, seed=seed, log=log, tag="synth")
+        arm = {"synthetic_test": ov.instruction_metrics(ov.score_all(params, vcfg, z_te, ti_te, tx.vecs),
+                                                        test["success"], test["own"], ti_te, tx, "heldout_paraphrase")}
+        if real is not None:
+            arm["real"] = score_real(params, vcfg)
+        res["arms"][str(n)] = arm
+        log(f"[synth] {n} scenes: synthetic own first " + ", ".join(
+            f"{k} {v['own_ranks_first']:.3f}" for k, v in arm["synthetic_test"]["tasks"].items())
+            + ("" if real is None else "; real own first " + ", ".join(
+                f"{k} {v['own_ranks_first']:.3f}" for k, v in arm["real"]["tasks"].items())))
+    return res
+
+
+def value_markdown(res: dict) -> str:
+    from experiments.common import markdown_head
+    from envs.tasks import TASK_NAMES
+
+    lines = markdown_head("The value trained on rendered synthetic scenes", res) + [
+        ("Frozen encoder" if res.get("tokens", "encoder") == "encoder" else "Raw pixel patches (no encoder), at the "
+         "patch size of the encoder") + f" of `{res['ckpt']}` (camera {res['camera']}; tokens "
+        f"{res.get('token_shape')}); value ensemble trained on N synthetic scenes "
+        f"(modes {', '.join(res['modes'])}), {res['steps']} steps of {res['batch']} scenes x 16 instructions, listwise "
+        f"weight {res['listwise_weight']}, seed {res['seed']}. Scored with held-out paraphrases on "
+        f"{res['test_scenes']} fresh synthetic scenes and on every success state of the episodes' own instruction in "
+        f"`{res['eval_data']}` (real expert episodes no stage saw).", "",
+        "| value | scored on | AUC | own first: " + " / ".join(TASK_NAMES[1:]) + " | success states |",
+        "|---|---|---|---|---|"]
+
+    def row(name, where, m):
+        t = m["tasks"]
+        lines.append(f"| {name} | {where} | {m['auc']:.3f} | " + " / ".join(
+            f"{t[k]['own_ranks_first']:.3f}" if k in t else "-" for k in TASK_NAMES[1:]) + " | " + " / ".join(
+            str(t[k]["success_states"]) if k in t else "-" for k in TASK_NAMES[1:]) + " |")
+
+    if "checkpoint_value_on_real" in res:
+        row("the checkpoint's value stage (real expert data)", "real", res["checkpoint_value_on_real"])
+    for n, arm in res["arms"].items():
+        row(f"{n} synthetic scenes", "synthetic", arm["synthetic_test"])
+        if "real" in arm:
+            row(f"{n} synthetic scenes", "real", arm["real"])
+    return "\n".join(lines) + "\n"
+
+
+def _ints(text: str, flag: str) -> list[int]:
+    try:
+        v = [int(x) for x in text.split(",") if x]
+    except ValueError:
+        raise SystemExit(f"error: {flag} must be comma-separated integers, got {text!r}")
+    if not v or min(v) < 16:
+        raise SystemExit(f"error: {flag} must name scene counts of at least 16, got {text!r}")
+    return v
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.synth_scenes", description=__doc__.split("\n")[0])
+    ap.add_argument("what", choices=("probe", "value"))
+    ap.add_argument("--ckpt", required=True, help="pipeline checkpoint directory (its encoder, camera and env)")
+    ap.add_argument("--fit-scenes", default="256,1024,4096", help="probe: fitting-set sizes (the curve)")
+    ap.add_argument("--scenes", default="4096", help="value: training-set sizes, one value per size")
+    ap.add_argument("--test-scenes", type=int, default=1024)
+    ap.add_argument("--eval-data", default=None, help="value: a jvf dataset of real episodes no stage saw")
+    ap.add_argument("--text-table", default=None, help="MiniLM table (else the live model)")
+    ap.add_argument("--split", default="train", help="scene split of the synthetic scenes")
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--listwise", type=float, default=1.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tokens", choices=("encoder", "pixels"), default="encoder",
+                    help="value: what the value reads, the checkpoint's frozen encoder latents or raw pixel patches")
+    ap.add_argument("--cache-dir", default=None, help="keep the generated scenes here (probe and value share them)")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    if not args.out.endswith(".json"):
+        ap.error("--out must end in .json (a .md table is written beside it)")
+    if args.test_scenes < 16 or args.steps < 1 or args.batch < 1:
+        ap.error("--test-scenes must be >= 16, --steps and --batch >= 1")
+    import jvf
+    from experiments.common import provenance, write_json_and_markdown
+    from jvf import pipeline
+
+    jvf.enable_compilation_cache()
+    if not pipeline.stage_done(pipeline.Path(args.ckpt), "encoder"):
+        ap.error(f"--ckpt {args.ckpt!r} has no encoder stage")
+    command = "python -m experiments.synth_scenes " + " ".join(sys.argv[1:] if argv is None else argv)
+    if args.what == "probe":
+        res = probe(args.ckpt, fit_scenes=_ints(args.fit_scenes, "--fit-scenes"), test_scenes=args.test_scenes,
+                    split=args.split, seed=args.seed, cache_dir=args.cache_dir)
+        md = probe_markdown
+    else:
+        res = value(args.ckpt, scenes=_ints(args.scenes, "--scenes"), test_scenes=args.test_scenes,
+                    eval_data=args.eval_data, text_table=args.text_table, split=args.split, steps=args.steps,
+                    batch=args.batch, listwise=args.listwise, seed=args.seed, tokens=args.tokens,
+                    cache_dir=args.cache_dir)
+        md = value_markdown
+    res = {"provenance": dict(provenance(), command=command), **res}
+    write_json_and_markdown(args.out, res, md(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

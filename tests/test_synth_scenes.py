@@ -1,0 +1,92 @@
+"""experiments.synth_scenes: posed scenes against the envs' predicate, and the real-success-state reader."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from envs.tasks import ALL_SPECS, TASK_IDS
+from experiments import synth_scenes as ss
+
+N = 48
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    print("\n[jvf tests] compiling the synthetic-scene program (pose + render, 16 px)...", flush=True)
+    return ss.generate("pick", "train", N, 0, image_size=16, camera="front", chunk=N, log=lambda *_: None)
+
+
+def test_every_posed_scene_meets_its_own_instruction_and_not_the_near_misses(scenes):
+    y, mode, own = scenes["success"], np.asarray(ss.MODES)[scenes["mode"]], scenes["own"]
+    assert y.shape == (N, len(ALL_SPECS)) and y.dtype == bool
+    assert len(set(mode.tolist())) >= 5  # the modes are drawn, not fixed
+    task = ALL_SPECS[:, 0]
+    for k in range(N):
+        if own[k] >= 0:
+            assert y[k, own[k]]
+            assert y[k].sum() == 1  # nothing else holds: one block moved, the drawer stays shut
+        else:
+            assert not y[k].any()  # rest, and a grasp still on the table (a pick near miss)
+    held = np.isin(mode, ("grasp", "pick", "carry"))
+    a = ALL_SPECS[np.maximum(own, 0), 1]
+    # a held block sits between the pads, a released one does not
+    for k in np.nonzero(held & (own >= 0))[0]:
+        assert np.linalg.norm(scenes["block_pos"][k, a[k]] - scenes["pad_mid"][k]) < 0.005
+        assert scenes["block_pos"][k, a[k], 2] >= 0.07 - 1e-6
+    for k in np.nonzero(mode == "stack")[0]:
+        _, ka, kb = ALL_SPECS[own[k]]
+        assert not y[k, np.nonzero((task == 3) & (ALL_SPECS[:, 1] == kb) & (ALL_SPECS[:, 2] == ka))[0][0]]
+    for k in np.nonzero(mode == "grasp")[0]:  # the gripper holds some block at table height
+        d = np.linalg.norm(scenes["block_pos"][k] - scenes["pad_mid"][k], axis=1)
+        assert d.min() < 0.005 and scenes["grip"][k] < 0.75
+        assert not y[k, task == TASK_IDS["pick"]].any()
+
+
+def test_posed_scenes_render_the_scene_colours(scenes):
+    img = scenes["image"]
+    assert img.shape == (N, 16, 16, 3) and img.dtype == np.uint8
+    assert len({im.tobytes() for im in img}) == N  # every layout is its own frame
+    bc = scenes["block_color"]
+    assert all(len(set(r.tolist())) == 3 for r in bc)
+
+
+def test_real_success_states_are_the_own_instruction_successes(tmp_path):
+    from synth_data import synthetic
+
+    ds = synthetic(tmp_path / "d", T=10, E=3, shards=2, hw=8)
+    r = ss.real_success_states(str(ds))
+    # episode 0 of each shard succeeds at its own instruction from t = 6 (5 states to t = 10); nothing else does
+    assert r["episodes"] == 6 and len(r["own"]) == 10
+    assert sorted(set(r["ep"].tolist())) == [0, 3]
+    assert r["success"][np.arange(10), r["own"]].all()
+    assert r["frames"].shape == (10, 8, 8, 3)
+
+
+def test_probe_helpers_key_positions_by_colour():
+    pos = np.arange(2 * 2 * 3, dtype=np.float32).reshape(2, 2, 3)
+    cols = np.array([[4, 1], [1, 7]])
+    by = ss._by_color(pos, cols)
+    assert set(by) == {1, 4, 7}
+    present, xyz = by[1]
+    assert present.all() and np.allclose(xyz, [pos[0, 1], pos[1, 0]])
+    assert ss._pooled_pixels(np.full((3, 16, 16, 3), 255, np.uint8)).shape == (3, 4 * 4 * 3)
+
+
+def test_bad_arguments_exit_non_zero(tmp_path):
+    with pytest.raises(SystemExit):
+        ss.main(["probe", "--ckpt", str(tmp_path), "--out", str(tmp_path / "x.txt")])
+    with pytest.raises(SystemExit):
+        ss.main(["probe", "--ckpt", str(tmp_path), "--out", str(tmp_path / "x.json")])  # no encoder stage
+    with pytest.raises(SystemExit):
+        ss._ints("64,abc", "--fit-scenes")
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_pixel_tokens_are_the_raw_patches_in_row_major_order():
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, size=(2, 32, 32, 3), dtype=np.uint8)
+    tok = ss.pixel_tokens(frames, 16)
+    assert tok.shape == (2, 4, 16 * 16 * 3) and tok.min() >= -1.0 and tok.max() <= 1.0
+    # token 1 is the top-right patch
+    want = frames[1, :16, 16:32].astype(np.float32) / 127.5 - 1.0
+    assert np.allclose(tok[1, 1], want.reshape(-1))
