@@ -247,16 +247,27 @@ def train_value(z_tr, y_tr, cols_tr, vecs, tx: Texts, *, steps: int, batch: int,
     return state.params, vcfg
 
 
-def score_all(params, vcfg, z: np.ndarray, ti: np.ndarray, vecs: np.ndarray, chunk: int = 512) -> np.ndarray:
-    """z [n, N, D], ti [n, 16] text rows of vecs -> [n, 16] ensemble-mean V logits (jvf.value.score)."""
+def _scorer(vcfg):
+    """-> jitted (params, z [B, N, D], c [B, 16, text_dim]) -> [B, 16] ensemble-mean V logits, one per config."""
     import jax
-    import jax.numpy as jnp
 
     from jvf import value as value_mod
 
-    table = jnp.asarray(vecs)
-    score = jax.jit(jax.vmap(lambda z, cs: jax.vmap(lambda c: value_mod.score(params, vcfg, z, c))(cs)))
-    return np.concatenate([np.asarray(score(jnp.asarray(z[i:i + chunk]), table[jnp.asarray(ti[i:i + chunk])]))
+    if vcfg not in _SCORERS:
+        _SCORERS[vcfg] = jax.jit(jax.vmap(lambda p, z, cs: jax.vmap(lambda c: value_mod.score(p, vcfg, z, c))(cs),
+                                          in_axes=(None, 0, 0)))
+    return _SCORERS[vcfg]
+
+
+_SCORERS: dict = {}
+
+
+def score_all(params, vcfg, z: np.ndarray, ti: np.ndarray, vecs: np.ndarray, chunk: int = 512) -> np.ndarray:
+    """z [n, N, D], ti [n, 16] text rows of vecs -> [n, 16] ensemble-mean V logits (jvf.value.score)."""
+    import jax.numpy as jnp
+
+    table, score = jnp.asarray(vecs), _scorer(vcfg)
+    return np.concatenate([np.asarray(score(params, jnp.asarray(z[i:i + chunk]), table[jnp.asarray(ti[i:i + chunk])]))
                            for i in range(0, len(z), chunk)])
 
 

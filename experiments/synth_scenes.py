@@ -46,6 +46,7 @@ import numpy as np
 
 MODES = ("rest", "grasp", "pick", "carry", "place", "stack")
 IK_ITERS = 4
+_GENERATORS: dict = {}  # (env, split, image size, camera) -> make_generator's jitted program
 GRIP_HELD = 0.5  # per-finger slide 0.02 m: the pads touch a 4 cm block
 
 
@@ -150,8 +151,10 @@ def generate(env_name: str, split: str, n: int, seed: int, *, image_size: int, c
 
     import envs
 
-    env = envs.make(env_name, split=split)
-    gen = make_generator(env, image_size, camera)
+    spec = (env_name, split, image_size, camera)
+    if spec not in _GENERATORS:  # one traced program per scene config, shared by the fit and test sets
+        _GENERATORS[spec] = make_generator(envs.make(env_name, split=split), image_size, camera)
+    gen = _GENERATORS[spec]
     keys = jax.random.split(jax.random.key(seed), n)
     parts, t0 = [], time.time()
     for i in range(0, n, chunk):
@@ -179,33 +182,18 @@ def generate(env_name: str, split: str, n: int, seed: int, *, image_size: int, c
 
 def _pooled_pixels(frames: np.ndarray, k: int = 4) -> np.ndarray:
     """uint8 [n, H, W, 3] -> f32 [n, H/k * W/k * 3]: raw pixels average-pooled k x k (768 features at 64 px)."""
-    f = frames.astype(np.float32) / 255.0
-    n, H, W, C = f.shape
-    return f.reshape(n, H // k, k, W // k, k, C).mean((2, 4)).reshape(n, -1)
+    from experiments.color_probe import pixel_tokens as patches
+
+    n = len(frames)
+    return patches(frames, k).reshape(n, -1, k * k, 3).mean(2).reshape(n, -1)
 
 
 def pixel_tokens(frames: np.ndarray, patch: int = 16) -> np.ndarray:
     """uint8 [n, H, W, 3] -> f32 [n, (H/patch) (W/patch), patch * patch * 3]: the raw patches as tokens, scaled to
     [-1, 1]. A value on them sees everything one frame shows, with nothing abstracted or lost."""
-    f = frames.astype(np.float32) / 127.5 - 1.0
-    n, H, W, C = f.shape
-    g = H // patch
-    return f.reshape(n, g, patch, g, patch, C).transpose(0, 1, 3, 2, 4, 5).reshape(n, g * g, patch * patch * C)
+    from experiments.color_probe import pixel_tokens as patches
 
-
-def _by_color(pos: np.ndarray, colors: np.ndarray) -> dict:
-    """pos [n, k, 3], colors [n, k] -> {colour: (present [n], xyz [n, 3])}, as jvf.evaluate.blocks_by_color."""
-    from jvf.evaluate import blocks_by_color
-
-    if pos.shape[1] == 3:
-        return blocks_by_color(np.concatenate([pos.reshape(len(pos), 9), np.zeros((len(pos), 1))], 1), colors)
-    out = {}
-    for c in np.unique(colors):
-        hit = colors == c
-        present = hit.any(1)
-        xyz = np.take_along_axis(pos, hit.argmax(1)[:, None, None], 1)[:, 0]
-        out[int(c)] = (present, np.where(present[:, None], xyz, 0.0))
-    return out
+    return 2.0 * patches(frames, patch) - 1.0
 
 
 def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, seed: int, cache_dir=None,
@@ -234,9 +222,9 @@ def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, see
     targets = {}
     for d in (fit, test):
         t = {"ee_xyz": d["ee"]}
-        for c, (present, xyz) in _by_color(d["block_pos"], d["block_color"]).items():
+        for c, (present, xyz) in evaluate.positions_by_color(d["block_pos"], d["block_color"]).items():
             t[f"block_{COLOR_NAMES[c]}"] = (present, xyz)
-        for c, (present, xyz) in _by_color(d["bowl_pos"], d["bowl_color"]).items():
+        for c, (present, xyz) in evaluate.positions_by_color(d["bowl_pos"], d["bowl_color"]).items():
             t[f"bowl_{COLOR_NAMES[c]}"] = (present, xyz[:, :2])
         targets.setdefault("fit", t) if d is fit else targets.setdefault("test", t)
     res = {"ckpt": ckpt, "env": env_name, "split": split, "camera": camera, "image_size": ecfg.image_size,

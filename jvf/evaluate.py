@@ -186,19 +186,24 @@ def world_model_metrics(wm_params, wcfg, enc_params, ecfg, held: dict, *, horizo
     return out
 
 
+def positions_by_color(pos: np.ndarray, colors: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """pos [M, k, d] of k objects, colors [M, k] their colour indices (each colour at most once per scene) ->
+    {colour: (present [M] bool, position [M, d], zero where absent)} for every colour that appears."""
+    out = {}
+    for c in np.unique(colors):
+        hit = colors == c  # [M, k]
+        present = hit.any(1)
+        x = np.take_along_axis(pos, hit.argmax(1)[:, None, None], 1)[:, 0]
+        out[int(c)] = (present, np.where(present[:, None], x, 0.0))
+    return out
+
+
 def blocks_by_color(objects: np.ndarray, block_colors: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """The position of the block of each palette colour: a target an image can identify. (A block's INDEX is not
     visible: index -> colour and index -> place are drawn afresh per episode, so "block 0's xyz" is not a function
     of the frame.)  objects [M, 10] (block xyz x3, drawer), block_colors [M, 3] colour index of each block ->
     {colour: (present [M] bool, xyz [M, 3], zero where absent)} for every colour that appears."""
-    out = {}
-    for c in np.unique(block_colors):
-        hit = block_colors == c  # [M, 3]; a scene holds each colour at most once
-        present = hit.any(1)
-        j = hit.argmax(1)
-        xyz = np.take_along_axis(objects[:, :9].reshape(-1, 3, 3), j[:, None, None], 1)[:, 0]
-        out[int(c)] = (present, np.where(present[:, None], xyz, 0.0))
-    return out
+    return positions_by_color(objects[:, :9].reshape(-1, 3, 3), block_colors)
 
 
 def probe_metrics(enc_params, ecfg, train: dict, held: dict, *, n_train: int = 8192, n_test: int = 2048,

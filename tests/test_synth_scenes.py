@@ -65,7 +65,9 @@ def test_real_success_states_are_the_own_instruction_successes(tmp_path):
 def test_probe_helpers_key_positions_by_colour():
     pos = np.arange(2 * 2 * 3, dtype=np.float32).reshape(2, 2, 3)
     cols = np.array([[4, 1], [1, 7]])
-    by = ss._by_color(pos, cols)
+    from jvf.evaluate import positions_by_color
+
+    by = positions_by_color(pos, cols)
     assert set(by) == {1, 4, 7}
     present, xyz = by[1]
     assert present.all() and np.allclose(xyz, [pos[0, 1], pos[1, 0]])
