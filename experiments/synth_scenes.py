@@ -278,6 +278,31 @@ def probe_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def fresh_encoder(config: str, frames: np.ndarray, *, image_size: int, steps: int | None, seed: int, train: bool = True,
+                  log=print):
+    """Train the encoder stage of pipeline config ``config`` self-supervised on ``frames`` (uint8 [n, H, W, 3]), each
+    frame a one-step episode. -> (frozen params (the EMA target), EncoderConfig, info dict). ``train=False`` only
+    returns the config (params None)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jvf import pipeline
+
+    cfg = pipeline.get_config(config, encoder_train=steps)
+    if cfg.encoder.image_size != image_size:
+        raise ValueError(f"config {config!r} takes {cfg.encoder.image_size}px frames, the scenes are {image_size}px")
+    info = {"from": f"fresh, config {config}", "patch": cfg.encoder.patch, "width": cfg.encoder.dim,
+            "grid": list(cfg.encoder.grid), "trained_on_scenes": int(len(frames)) if train else 0}
+    if not train:
+        return None, cfg.encoder, info
+    data = {"images": jnp.asarray(frames)[:, None], "valid": jnp.zeros(len(frames), jnp.int32)}  # [n, 1, H, W, 3]
+    log(f"[synth] training a fresh {config} encoder ({cfg.encoder.grid[0]}x{cfg.encoder.grid[1]} tokens of "
+        f"{cfg.encoder.patch} px) on {len(frames)} synthetic frames, {cfg.encoder_train.steps} JEPA steps")
+    params, metrics, _ = pipeline.train_encoder(cfg, data, jax.random.key(seed + 3), progress=True, log_every=250)
+    info["train_metrics"] = {k: float(v) for k, v in metrics.items() if np.ndim(v) == 0}
+    return jax.device_get(params), cfg.encoder, info
+
+
 def real_success_states(eval_data: str) -> dict:
     """Every state t <= valid of every episode of a jvf dataset where the episode's own instruction succeeds ->
     {"frames" [M, H, W, 3] u8, "success" [M, 16], "own" [M], "block_color" [M, 3], "bowl_color" [M, 2],
@@ -309,10 +334,15 @@ def real_success_states(eval_data: str) -> dict:
 
 def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | None, text_table: str | None,
           split: str, steps: int, batch: int, listwise: float, seed: int, tokens: str = "encoder", cache_dir=None,
-          log=print) -> dict:
+          encoder_config: str | None = None, encoder_steps: int | None = None, log=print) -> dict:
     """Train the value (experiments.oracle_value.train_value) on the frozen encoder's latents of synthetic scenes;
     score it on fresh synthetic scenes and on the success states of the real episodes of eval_data, with held-out
-    paraphrases. The checkpoint's own value stage is scored on the same real states and texts, as the reference."""
+    paraphrases. The checkpoint's own value stage is scored on the same real states and texts, as the reference.
+
+    ``encoder_config`` (a ``jvf.pipeline`` config name, e.g. ``small_p8``): instead of the checkpoint's encoder, train
+    a fresh one of that config self-supervised (``pipeline.train_encoder``, its JEPA stage, ``encoder_steps`` steps
+    or the config's) on the frames of the synthetic fitting scenes alone, then freeze it. With ``tokens="pixels"`` it
+    only sets the patch size. Neither the synthetic test scenes nor eval_data reach the encoder."""
     from experiments import oracle_value as ov
     from jvf import evaluate, pipeline
     from jvf.language import embedder
@@ -327,6 +357,11 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
                    cache_dir=cache_dir, log=log)
     test = generate(env_name, split, test_scenes, seed + 1, image_size=ecfg.image_size, camera=camera,
                    cache_dir=cache_dir, log=log)
+    encoder_info = None
+    if encoder_config is not None:
+        enc_params, ecfg, encoder_info = fresh_encoder(encoder_config, fit["image"], image_size=ecfg.image_size,
+                                                       steps=encoder_steps, seed=seed, train=tokens == "encoder",
+                                                       log=log)
     if tokens == "encoder":
         featurize = lambda frames: evaluate._encode_all(enc_params, ecfg, frames)  # noqa: E731  [n, N, D]
     else:  # "pixels": raw patches of the encoder's patch size
@@ -342,7 +377,8 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
     ti_te = tx.index(cols_te, "heldout_paraphrase", np.random.default_rng(seed + 7))
     res = {"ckpt": ckpt, "env": env_name, "split": split, "camera": camera, "test_scenes": test_scenes,
            "eval_data": eval_data, "steps": steps, "batch": batch, "listwise_weight": listwise, "seed": seed,
-           "modes": list(MODES), "tokens": tokens, "token_shape": list(z_fit.shape[1:]), "arms": {}}
+           "modes": list(MODES), "tokens": tokens, "token_shape": list(z_fit.shape[1:]),
+           "encoder": encoder_info or {"from": ckpt, "patch": ecfg.patch, "width": ecfg.dim}, "arms": {}}
 
     def score_real(params, vcfg) -> dict:
         s = ov.score_all(params, vcfg, real["z"], real["ti"], tx.vecs)
@@ -351,7 +387,7 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
         m["episodes_with_success"] = int(len(np.unique(real["ep"])))
         return m
 
-    if real is not None and tokens == "encoder" and pipeline.stage_done(pipeline.Path(ckpt), "value"):
+    if real is not None and tokens == "encoder" and encoder_config is None and pipeline.stage_done(pipeline.Path(ckpt), "value"):
         v_params, vcfg = pipeline.load_stage(ckpt, "value")
         res["checkpoint_value_on_real"] = score_real(v_params, vcfg)
         log("[synth] the checkpoint's own value on the real success states: own first "
@@ -372,13 +408,23 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
     return res
 
 
+def _features_text(res: dict) -> str:
+    enc = res.get("encoder") or {}
+    if res.get("tokens", "encoder") != "encoder":
+        return f"Raw pixel patches (no encoder) of {enc.get('patch', '?')} px, scenes of `{res['ckpt']}`'s env"
+    if str(enc.get("from", "")).startswith("fresh"):
+        return (f"A fresh encoder ({enc['from']}: {enc['grid'][0]}x{enc['grid'][1]} tokens of {enc['patch']} px, "
+                f"width {enc['width']}) trained self-supervised on the {enc['trained_on_scenes']} synthetic fitting "
+                f"frames only, then frozen; scenes of `{res['ckpt']}`'s env")
+    return f"Frozen encoder of `{res['ckpt']}`"
+
+
 def value_markdown(res: dict) -> str:
     from experiments.common import markdown_head
     from envs.tasks import TASK_NAMES
 
     lines = markdown_head("The value trained on rendered synthetic scenes", res) + [
-        ("Frozen encoder" if res.get("tokens", "encoder") == "encoder" else "Raw pixel patches (no encoder), at the "
-         "patch size of the encoder") + f" of `{res['ckpt']}` (camera {res['camera']}; tokens "
+        _features_text(res) + f" (camera {res['camera']}; tokens "
         f"{res.get('token_shape')}); value ensemble trained on N synthetic scenes "
         f"(modes {', '.join(res['modes'])}), {res['steps']} steps of {res['batch']} scenes x 16 instructions, listwise "
         f"weight {res['listwise_weight']}, seed {res['seed']}. Scored with held-out paraphrases on "
@@ -428,6 +474,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tokens", choices=("encoder", "pixels"), default="encoder",
                     help="value: what the value reads, the checkpoint's frozen encoder latents or raw pixel patches")
+    ap.add_argument("--encoder-config", default=None,
+                    help="value: train a fresh encoder of this jvf.pipeline config (e.g. small_p8) on the synthetic "
+                         "fitting frames instead of using the checkpoint's; with --tokens pixels, only its patch size")
+    ap.add_argument("--encoder-steps", type=int, default=None, help="JEPA steps of --encoder-config (its default)")
     ap.add_argument("--cache-dir", default=None, help="keep the generated scenes here (probe and value share them)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
@@ -451,7 +501,8 @@ def main(argv=None) -> int:
         res = value(args.ckpt, scenes=_ints(args.scenes, "--scenes"), test_scenes=args.test_scenes,
                     eval_data=args.eval_data, text_table=args.text_table, split=args.split, steps=args.steps,
                     batch=args.batch, listwise=args.listwise, seed=args.seed, tokens=args.tokens,
-                    cache_dir=args.cache_dir)
+                    cache_dir=args.cache_dir, encoder_config=args.encoder_config,
+                    encoder_steps=args.encoder_steps)
         md = value_markdown
     res = {"provenance": dict(provenance(), command=command), **res}
     write_json_and_markdown(args.out, res, md(res))

@@ -92,3 +92,18 @@ def test_pixel_tokens_are_the_raw_patches_in_row_major_order():
     # token 1 is the top-right patch
     want = frames[1, :16, 16:32].astype(np.float32) / 127.5 - 1.0
     assert np.allclose(tok[1, 1], want.reshape(-1))
+
+
+def test_fresh_encoder_trains_on_the_synthetic_frames_and_checks_the_frame_size(scenes):
+    from jvf import evaluate, pipeline
+
+    params, ecfg, info = ss.fresh_encoder("tiny", scenes["image"], image_size=16, steps=3, seed=0, log=lambda *_: None)
+    want = pipeline.get_config("tiny").encoder
+    assert ecfg == want and info["patch"] == want.patch and info["trained_on_scenes"] == N
+    assert info["train_metrics"]["steps_done"] == 3
+    z = evaluate._encode_all(params, ecfg, scenes["image"][:8])  # [8, N_tok, D]
+    assert z.shape == (8, want.num_tokens, want.dim) and np.isfinite(z).all() and z.std(0).mean() > 0
+    none, cfg_only, _ = ss.fresh_encoder("tiny", scenes["image"], image_size=16, steps=3, seed=0, train=False)
+    assert none is None and cfg_only == want
+    with pytest.raises(ValueError, match="16px"):
+        ss.fresh_encoder("small_p8", scenes["image"], image_size=16, steps=3, seed=0)
