@@ -197,9 +197,11 @@ def pixel_tokens(frames: np.ndarray, patch: int = 16) -> np.ndarray:
 
 
 def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, seed: int, cache_dir=None,
-          log=print) -> dict:
+          encoder_config: str | None = None, encoder_steps: int | None = None, log=print) -> dict:
     """Ridge probes (jvf.evaluate.ridge_r2_cv, lambda by 4-fold CV over scenes) of ee xyz, each block's xyz by colour
-    and each bowl's xy by colour, on the trained encoder, a random-init one and pooled raw pixels."""
+    and each bowl's xy by colour, on the trained encoder, a random-init one and pooled raw pixels. With
+    ``encoder_config`` the trained encoder is a fresh one of that config (``fresh_encoder``: self-supervised on the
+    largest fitting set's frames), and the random-init one has its config too."""
     import jax
 
     from envs.splits import COLOR_NAMES
@@ -214,8 +216,14 @@ def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, see
                    cache_dir=cache_dir, log=log)
     test = generate(env_name, split, test_scenes, seed + 1, image_size=ecfg.image_size, camera=camera,
                    cache_dir=cache_dir, log=log)
+    trained_name = "trained encoder"
+    encoder_info = None
+    if encoder_config is not None:
+        enc_params, ecfg, encoder_info = fresh_encoder(encoder_config, fit["image"], image_size=ecfg.image_size,
+                                                       steps=encoder_steps, seed=seed, cache_dir=cache_dir, log=log)
+        trained_name = f"fresh {encoder_config} encoder (synthetic frames)"
     feats = {}
-    for name, p in (("trained encoder", enc_params), ("random-init encoder", enc.init(jax.random.key(seed + 2), ecfg))):
+    for name, p in ((trained_name, enc_params), ("random-init encoder", enc.init(jax.random.key(seed + 2), ecfg))):
         log(f"[synth] encoding with the {name}")
         feats[name] = [evaluate._encode_all(p, ecfg, d["image"]).reshape(len(d["image"]), -1) for d in (fit, test)]
     feats["pixels, 4x4 pooled"] = [_pooled_pixels(d["image"]) for d in (fit, test)]
@@ -228,7 +236,8 @@ def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, see
             t[f"bowl_{COLOR_NAMES[c]}"] = (present, xyz[:, :2])
         targets.setdefault("fit", t) if d is fit else targets.setdefault("test", t)
     res = {"ckpt": ckpt, "env": env_name, "split": split, "camera": camera, "image_size": ecfg.image_size,
-           "test_scenes": test_scenes, "seed": seed, "features": {}}
+           "test_scenes": test_scenes, "seed": seed,
+           "encoder": encoder_info or {"from": ckpt, "patch": ecfg.patch, "width": ecfg.dim}, "features": {}}
     for fname, (x_fit, x_te) in feats.items():
         rows = {}
         for n in fit_scenes:
@@ -265,7 +274,10 @@ def probe_markdown(res: dict) -> str:
 
     ns = list(next(iter(res["features"].values()))["by_fit_scenes"])
     lines = markdown_head("Linear probes on rendered synthetic scenes", res) + [
-        f"Checkpoint `{res['ckpt']}` ({res['env']}, camera {res['camera']}, {res['image_size']} px). Ridge, lambda by "
+        f"Checkpoint `{res['ckpt']}` ({res['env']}, camera {res['camera']}, {res['image_size']} px"
+        + ("" if "fresh" not in str((res.get("encoder") or {}).get("from", "")) else
+           f"; its encoder replaced by a {res['encoder']['from']} one, trained on the synthetic fitting frames")
+        + "). Ridge, lambda by "
         f"4-fold CV over scenes, scored on {res['test_scenes']} fresh scenes of split `{res['split']}` (R^2, mean over "
         "dims and colours). Each scene is a reset layout posed in one of the modes " + ", ".join(MODES) + ".", "",
         "| features (dim) | fit scenes | ee xyz | blocks xyz by colour | bowls xy by colour |", "|---|---|---|---|---|"]
@@ -279,14 +291,19 @@ def probe_markdown(res: dict) -> str:
 
 
 def fresh_encoder(config: str, frames: np.ndarray, *, image_size: int, steps: int | None, seed: int, train: bool = True,
-                  log=print):
+                  cache_dir: str | None = None, log=print):
     """Train the encoder stage of pipeline config ``config`` self-supervised on ``frames`` (uint8 [n, H, W, 3]), each
     frame a one-step episode. -> (frozen params (the EMA target), EncoderConfig, info dict). ``train=False`` only
-    returns the config (params None)."""
+    returns the config (params None). With cache_dir the trained encoder is kept as a jvf checkpoint named by the
+    config, steps, seed and a digest of the frames, and read back (checked against the config) on the next call."""
+    import hashlib
+    import json
+    import os
+
     import jax
     import jax.numpy as jnp
 
-    from jvf import pipeline
+    from jvf import checkpoint, encoder as enc, pipeline
 
     cfg = pipeline.get_config(config, encoder_train=steps)
     if cfg.encoder.image_size != image_size:
@@ -295,12 +312,25 @@ def fresh_encoder(config: str, frames: np.ndarray, *, image_size: int, steps: in
             "grid": list(cfg.encoder.grid), "trained_on_scenes": int(len(frames)) if train else 0}
     if not train:
         return None, cfg.encoder, info
+    where = None
+    if cache_dir:
+        digest = hashlib.sha256(np.ascontiguousarray(frames).tobytes()).hexdigest()[:12]
+        where = os.path.join(cache_dir, f"encoder_{config}_steps{cfg.encoder_train.steps}_seed{seed}_n{len(frames)}"
+                                        f"_{digest}")
+        if checkpoint.latest_step(where) is not None:
+            params, _, meta = checkpoint.load(where, cfg_cls=enc.EncoderConfig, expected_cfg=cfg.encoder)
+            log(f"[synth] fresh {config} encoder read from {where}")
+            return params, cfg.encoder, dict(info, train_metrics=meta.get("metrics") or {}, cached=where)
     data = {"images": jnp.asarray(frames)[:, None], "valid": jnp.zeros(len(frames), jnp.int32)}  # [n, 1, H, W, 3]
     log(f"[synth] training a fresh {config} encoder ({cfg.encoder.grid[0]}x{cfg.encoder.grid[1]} tokens of "
         f"{cfg.encoder.patch} px) on {len(frames)} synthetic frames, {cfg.encoder_train.steps} JEPA steps")
     params, metrics, _ = pipeline.train_encoder(cfg, data, jax.random.key(seed + 3), progress=True, log_every=250)
     info["train_metrics"] = {k: float(v) for k, v in metrics.items() if np.ndim(v) == 0}
-    return jax.device_get(params), cfg.encoder, info
+    params = jax.device_get(params)
+    if where:
+        checkpoint.save(where, int(metrics["steps_done"]), params, cfg.encoder, metrics=info["train_metrics"])
+        log(f"[synth] fresh encoder kept in {where} ({json.dumps(info['train_metrics'])[:120]})")
+    return params, cfg.encoder, info
 
 
 def real_success_states(eval_data: str) -> dict:
@@ -361,7 +391,7 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
     if encoder_config is not None:
         enc_params, ecfg, encoder_info = fresh_encoder(encoder_config, fit["image"], image_size=ecfg.image_size,
                                                        steps=encoder_steps, seed=seed, train=tokens == "encoder",
-                                                       log=log)
+                                                       cache_dir=cache_dir, log=log)
     if tokens == "encoder":
         featurize = lambda frames: evaluate._encode_all(enc_params, ecfg, frames)  # noqa: E731  [n, N, D]
     else:  # "pixels": raw patches of the encoder's patch size
@@ -475,8 +505,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tokens", choices=("encoder", "pixels"), default="encoder",
                     help="value: what the value reads, the checkpoint's frozen encoder latents or raw pixel patches")
     ap.add_argument("--encoder-config", default=None,
-                    help="value: train a fresh encoder of this jvf.pipeline config (e.g. small_p8) on the synthetic "
-                         "fitting frames instead of using the checkpoint's; with --tokens pixels, only its patch size")
+                    help="train a fresh encoder of this jvf.pipeline config (e.g. small_p8) on the synthetic fitting "
+                         "frames instead of using the checkpoint's (kept in --cache-dir); value with --tokens pixels: "
+                         "only its patch size")
     ap.add_argument("--encoder-steps", type=int, default=None, help="JEPA steps of --encoder-config (its default)")
     ap.add_argument("--cache-dir", default=None, help="keep the generated scenes here (probe and value share them)")
     ap.add_argument("--out", required=True)
@@ -495,7 +526,8 @@ def main(argv=None) -> int:
     command = "python -m experiments.synth_scenes " + " ".join(sys.argv[1:] if argv is None else argv)
     if args.what == "probe":
         res = probe(args.ckpt, fit_scenes=_ints(args.fit_scenes, "--fit-scenes"), test_scenes=args.test_scenes,
-                    split=args.split, seed=args.seed, cache_dir=args.cache_dir)
+                    split=args.split, seed=args.seed, cache_dir=args.cache_dir, encoder_config=args.encoder_config,
+                    encoder_steps=args.encoder_steps)
         md = probe_markdown
     else:
         res = value(args.ckpt, scenes=_ints(args.scenes, "--scenes"), test_scenes=args.test_scenes,

@@ -94,15 +94,22 @@ def test_pixel_tokens_are_the_raw_patches_in_row_major_order():
     assert np.allclose(tok[1, 1], want.reshape(-1))
 
 
-def test_fresh_encoder_trains_on_the_synthetic_frames_and_checks_the_frame_size(scenes):
+def test_fresh_encoder_trains_on_the_synthetic_frames_and_checks_the_frame_size(scenes, tmp_path):
+    import jax
+
     from jvf import evaluate, pipeline
 
-    params, ecfg, info = ss.fresh_encoder("tiny", scenes["image"], image_size=16, steps=3, seed=0, log=lambda *_: None)
+    params, ecfg, info = ss.fresh_encoder("tiny", scenes["image"], image_size=16, steps=3, seed=0,
+                                          cache_dir=str(tmp_path), log=lambda *_: None)
     want = pipeline.get_config("tiny").encoder
     assert ecfg == want and info["patch"] == want.patch and info["trained_on_scenes"] == N
     assert info["train_metrics"]["steps_done"] == 3
     z = evaluate._encode_all(params, ecfg, scenes["image"][:8])  # [8, N_tok, D]
     assert z.shape == (8, want.num_tokens, want.dim) and np.isfinite(z).all() and z.std(0).mean() > 0
+    back, cfg_back, info_back = ss.fresh_encoder("tiny", scenes["image"], image_size=16, steps=3, seed=0,
+                                                 cache_dir=str(tmp_path), log=lambda *_: None)  # read, not retrained
+    assert cfg_back == want and "cached" in info_back and info_back["train_metrics"]["steps_done"] == 3
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(back)))
     none, cfg_only, _ = ss.fresh_encoder("tiny", scenes["image"], image_size=16, steps=3, seed=0, train=False)
     assert none is None and cfg_only == want
     with pytest.raises(ValueError, match="16px"):
