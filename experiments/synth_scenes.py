@@ -197,7 +197,8 @@ def pixel_tokens(frames: np.ndarray, patch: int = 16) -> np.ndarray:
 
 
 def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, seed: int, cache_dir=None,
-          encoder_config: str | None = None, encoder_steps: int | None = None, log=print) -> dict:
+          encoder_config: str | None = None, encoder_steps: int | None = None, encoder_width: int | None = None,
+          log=print) -> dict:
     """Ridge probes (jvf.evaluate.ridge_r2_cv, lambda by 4-fold CV over scenes) of ee xyz, each block's xyz by colour
     and each bowl's xy by colour, on the trained encoder, a random-init one and pooled raw pixels. With
     ``encoder_config`` the trained encoder is a fresh one of that config (``fresh_encoder``: self-supervised on the
@@ -220,7 +221,8 @@ def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, see
     encoder_info = None
     if encoder_config is not None:
         enc_params, ecfg, encoder_info = fresh_encoder(encoder_config, fit["image"], image_size=ecfg.image_size,
-                                                       steps=encoder_steps, seed=seed, cache_dir=cache_dir, log=log)
+                                                       steps=encoder_steps, seed=seed, cache_dir=cache_dir,
+                                                       width=encoder_width, log=log)
         trained_name = f"fresh {encoder_config} encoder (synthetic frames)"
     feats = {}
     for name, p in ((trained_name, enc_params), ("random-init encoder", enc.init(jax.random.key(seed + 2), ecfg))):
@@ -291,11 +293,13 @@ def probe_markdown(res: dict) -> str:
 
 
 def fresh_encoder(config: str, frames: np.ndarray, *, image_size: int, steps: int | None, seed: int, train: bool = True,
-                  cache_dir: str | None = None, log=print):
+                  cache_dir: str | None = None, width: int | None = None, log=print):
     """Train the encoder stage of pipeline config ``config`` self-supervised on ``frames`` (uint8 [n, H, W, 3]), each
     frame a one-step episode. -> (frozen params (the EMA target), EncoderConfig, info dict). ``train=False`` only
-    returns the config (params None). With cache_dir the trained encoder is kept as a jvf checkpoint named by the
+    returns the config (params None). ``width`` overrides the encoder's token width (the JEPA predictor keeps its
+    own). With cache_dir the trained encoder is kept as a jvf checkpoint named by the
     config, steps, seed and a digest of the frames, and read back (checked against the config) on the next call."""
+    import dataclasses
     import hashlib
     import json
     import os
@@ -306,16 +310,23 @@ def fresh_encoder(config: str, frames: np.ndarray, *, image_size: int, steps: in
     from jvf import checkpoint, encoder as enc, pipeline
 
     cfg = pipeline.get_config(config, encoder_train=steps)
+    if width is not None:
+        try:
+            cfg = dataclasses.replace(cfg, jepa=dataclasses.replace(
+                cfg.jepa, encoder=dataclasses.replace(cfg.encoder, width=int(width))))
+        except ValueError as e:
+            raise ValueError(f"--encoder-width {width}: {e}") from None
     if cfg.encoder.image_size != image_size:
         raise ValueError(f"config {config!r} takes {cfg.encoder.image_size}px frames, the scenes are {image_size}px")
-    info = {"from": f"fresh, config {config}", "patch": cfg.encoder.patch, "width": cfg.encoder.dim,
+    name = config if width is None else f"{config}, width {cfg.encoder.dim}"
+    info = {"from": f"fresh, config {name}", "patch": cfg.encoder.patch, "width": cfg.encoder.dim,
             "grid": list(cfg.encoder.grid), "trained_on_scenes": int(len(frames)) if train else 0}
     if not train:
         return None, cfg.encoder, info
     where = None
     if cache_dir:
         digest = hashlib.sha256(np.ascontiguousarray(frames).tobytes()).hexdigest()[:12]
-        where = os.path.join(cache_dir, f"encoder_{config}_steps{cfg.encoder_train.steps}_seed{seed}_n{len(frames)}"
+        where = os.path.join(cache_dir, f"encoder_{config}{'' if width is None else f'_w{width}'}_steps{cfg.encoder_train.steps}_seed{seed}_n{len(frames)}"
                                         f"_{digest}")
         if checkpoint.latest_step(where) is not None:
             params, _, meta = checkpoint.load(where, cfg_cls=enc.EncoderConfig, expected_cfg=cfg.encoder)
@@ -364,7 +375,8 @@ def real_success_states(eval_data: str) -> dict:
 
 def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | None, text_table: str | None,
           split: str, steps: int, batch: int, listwise: float, seed: int, tokens: str = "encoder", cache_dir=None,
-          encoder_config: str | None = None, encoder_steps: int | None = None, log=print) -> dict:
+          encoder_config: str | None = None, encoder_steps: int | None = None, encoder_width: int | None = None,
+          log=print) -> dict:
     """Train the value (experiments.oracle_value.train_value) on the frozen encoder's latents of synthetic scenes;
     score it on fresh synthetic scenes and on the success states of the real episodes of eval_data, with held-out
     paraphrases. The checkpoint's own value stage is scored on the same real states and texts, as the reference.
@@ -391,7 +403,7 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
     if encoder_config is not None:
         enc_params, ecfg, encoder_info = fresh_encoder(encoder_config, fit["image"], image_size=ecfg.image_size,
                                                        steps=encoder_steps, seed=seed, train=tokens == "encoder",
-                                                       cache_dir=cache_dir, log=log)
+                                                       cache_dir=cache_dir, width=encoder_width, log=log)
     if tokens == "encoder":
         featurize = lambda frames: evaluate._encode_all(enc_params, ecfg, frames)  # noqa: E731  [n, N, D]
     else:  # "pixels": raw patches of the encoder's patch size
@@ -509,11 +521,15 @@ def main(argv=None) -> int:
                          "frames instead of using the checkpoint's (kept in --cache-dir); value with --tokens pixels: "
                          "only its patch size")
     ap.add_argument("--encoder-steps", type=int, default=None, help="JEPA steps of --encoder-config (its default)")
+    ap.add_argument("--encoder-width", type=int, default=None,
+                    help="token width of the --encoder-config encoder (its default); the JEPA predictor keeps its own")
     ap.add_argument("--cache-dir", default=None, help="keep the generated scenes here (probe and value share them)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     if not args.out.endswith(".json"):
         ap.error("--out must end in .json (a .md table is written beside it)")
+    if args.encoder_width is not None and args.encoder_config is None:
+        ap.error("--encoder-width needs --encoder-config (it sets the width of a fresh encoder)")
     if args.test_scenes < 16 or args.steps < 1 or args.batch < 1:
         ap.error("--test-scenes must be >= 16, --steps and --batch >= 1")
     import jvf
@@ -527,14 +543,14 @@ def main(argv=None) -> int:
     if args.what == "probe":
         res = probe(args.ckpt, fit_scenes=_ints(args.fit_scenes, "--fit-scenes"), test_scenes=args.test_scenes,
                     split=args.split, seed=args.seed, cache_dir=args.cache_dir, encoder_config=args.encoder_config,
-                    encoder_steps=args.encoder_steps)
+                    encoder_steps=args.encoder_steps, encoder_width=args.encoder_width)
         md = probe_markdown
     else:
         res = value(args.ckpt, scenes=_ints(args.scenes, "--scenes"), test_scenes=args.test_scenes,
                     eval_data=args.eval_data, text_table=args.text_table, split=args.split, steps=args.steps,
                     batch=args.batch, listwise=args.listwise, seed=args.seed, tokens=args.tokens,
                     cache_dir=args.cache_dir, encoder_config=args.encoder_config,
-                    encoder_steps=args.encoder_steps)
+                    encoder_steps=args.encoder_steps, encoder_width=args.encoder_width)
         md = value_markdown
     res = {"provenance": dict(provenance(), command=command), **res}
     write_json_and_markdown(args.out, res, md(res))

@@ -112,5 +112,12 @@ def test_fresh_encoder_trains_on_the_synthetic_frames_and_checks_the_frame_size(
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(back)))
     none, cfg_only, _ = ss.fresh_encoder("tiny", scenes["image"], image_size=16, steps=3, seed=0, train=False)
     assert none is None and cfg_only == want
+    p_w, cfg_w, info_w = ss.fresh_encoder("tiny", scenes["image"][:16], image_size=16, steps=2, seed=0, width=16,
+                                          log=lambda *_: None)
+    assert cfg_w.dim == 16 and info_w["width"] == 16 and "width 16" in info_w["from"]
+    assert evaluate._encode_all(p_w, cfg_w, scenes["image"][:2]).shape == (2, want.num_tokens, 16)
+    with pytest.raises(SystemExit):
+        ss.main(["value", "--ckpt", "checkpoints/pick", "--encoder-width", "128", "--out", str(tmp_path / "w.json")])
+    assert not (tmp_path / "w.json").exists()
     with pytest.raises(ValueError, match="16px"):
         ss.fresh_encoder("small_p8", scenes["image"], image_size=16, steps=3, seed=0)
