@@ -107,7 +107,8 @@ class PipelineConfig:
     FIELDS_ADDED_LATER: typing.ClassVar[dict] = {"value_objective": "bce_rank", "td_cql_margin": 1.0,
                                                  "contrast_weight": 1.0, "color_augment": 0.0,
                                                  "paraphrase_augment": 0.0, "shift_augment": 0,
-                                                 "color_augment_mode": "permute"}
+                                                 "color_augment_mode": "permute", "synth_weight": 0.0,
+                                                 "synth_batch": 32}
 
     name: str
     jepa: jepa.JEPAConfig
@@ -145,6 +146,12 @@ class PipelineConfig:
     # Value stage only: every episode's frames translated by a random (dy, dx) of up to this many pixels at each step
     # (edges replicated; ``shift_augmented``), so that blocks appear at positions no training layout had.
     shift_augment: int = 0
+    # Value stage only: weight of the synthetic-scene term (``synth_value_loss``), which needs a scene file of
+    # ``envs.synth`` (``run(..., synth=FILE)``, ``--synth``): each step, synth_batch posed scenes of thousands of
+    # layouts, each under all 16 scene instructions in random train phrasings, by success BCE plus the listwise
+    # instruction loss. 0 = off. Expert episodes give one layout each; these give a layout per scene.
+    synth_weight: float = 0.0
+    synth_batch: int = 32
     heldout_fraction: float = 0.1
     seed: int = 0
 
@@ -166,6 +173,9 @@ class PipelineConfig:
                                 f"{', '.join(COLOR_AUGMENT_MODES)}")
         if not 0.0 <= self.paraphrase_augment <= 1.0:
             raise PipelineError(f"paraphrase_augment must be in [0, 1], got {self.paraphrase_augment!r}")
+        if not self.synth_weight >= 0.0 or not isinstance(self.synth_batch, int) or self.synth_batch < 1:
+            raise PipelineError(f"synth_weight must be >= 0 and synth_batch a whole number >= 1, got "
+                                f"{self.synth_weight!r} and {self.synth_batch!r}")
 
     @property
     def encoder(self) -> enc.EncoderConfig:
@@ -228,6 +238,19 @@ CONFIGS: dict[str, PipelineConfig] = {
 CONFIGS["small_p8"] = _derive(
     "small_p8", dataclasses.replace(CONFIGS["small"].encoder, patch=8),
     jepa_kw=dict(pred_width=64, pred_depth=1, pred_heads=4, block_size=(4, 4)),  # ~40% of tokens masked, as in small
+    wm_kw=dict(width=96, depth=3, heads=4, max_steps=16, rollout_steps=3),
+    flow_kw=dict(H=10, width=64, depth=2, heads=4),
+    value_kw=dict(width=64, heads=4, num_queries=2, head_hidden=128, action_embed=16, ensemble_size=3),
+    stages={k: getattr(CONFIGS["small"], k) for k in ("encoder_train", "wm_train", "prior_train", "value_train")},
+    window=CONFIGS["small"].window)
+
+# "small" with 256-wide tokens (4x4 x 256): on rendered synthetic pick scenes a value on a fresh encoder of this width
+# ranks its own instruction first as often as one on raw pixels, where the 64-wide latent loses the colour of the held
+# block (README, "A wider token does fix most of it"). The world model, prior and value take their token width from
+# it; their own widths, and the JEPA predictor's, stay those of "small".
+CONFIGS["small_w256"] = _derive(
+    "small_w256", dataclasses.replace(CONFIGS["small"].encoder, width=256),
+    jepa_kw=dict(pred_width=64, pred_depth=1, pred_heads=4, block_size=(2, 2)),
     wm_kw=dict(width=96, depth=3, heads=4, max_steps=16, rollout_steps=3),
     flow_kw=dict(H=10, width=64, depth=2, heads=4),
     value_kw=dict(width=64, heads=4, num_queries=2, head_hidden=128, action_embed=16, ensemble_size=3),
@@ -742,6 +765,69 @@ def td_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: Array,
             "y": y}
 
 
+# --------------------------------------------------------------------------------------------------------------------
+# Synthetic scenes (value stage): envs.synth's posed layouts, one per scene
+# --------------------------------------------------------------------------------------------------------------------
+def load_synth(path: str | os.PathLike, env: str, image_size: int, camera: str) -> tuple[dict, dict]:
+    """A scene file of ``envs.synth`` for the value stage -> (scenes, meta), checked against what the stage reads:
+    the env, the frame size and the camera of the dataset. PipelineError names any mismatch or corruption."""
+    from envs import synth
+    from envs.splits import COLOR_NAMES
+
+    try:
+        scenes, meta = synth.load(str(path))
+    except synth.SynthError as e:
+        raise PipelineError(f"synthetic scenes: {e}") from None
+    want = {"env": env, "image_size": image_size, "camera": camera}
+    got = {k: meta.get(k) for k in want}
+    if got != want:
+        raise PipelineError(f"synthetic scenes {str(path)!r} are {got}, but the value stage reads {want}")
+    if scenes["image"].shape[1:3] != (image_size, image_size):
+        raise PipelineError(f"synthetic scenes {str(path)!r} hold {list(scenes['image'].shape[1:3])} frames, not "
+                            f"{image_size}px")
+    if max(int(scenes["block_color"].max()), int(scenes["bowl_color"].max())) >= len(COLOR_NAMES):
+        raise PipelineError(f"synthetic scenes {str(path)!r} name colours outside the {len(COLOR_NAMES)} known")
+    return scenes, meta
+
+
+def synth_device(scenes: dict, enc_params, ecfg: enc.EncoderConfig, chunk: int = 256) -> dict:
+    """Scenes of ``load_synth`` -> device arrays for ``synth_value_loss``: {"z" [S, N, D] f32 (the frozen encoder's
+    latents, encoded once, ``chunk`` frames per call of one compiled program), "spec" [S, 16, 3] i32 (each scene
+    instruction's (task, colour a, colour b), ``text_specs``), "y" [S, 16] f32 (its success there)}."""
+    frames = np.asarray(scenes["image"])
+    S = len(frames)
+    chunk = min(chunk, S)
+    f = jax.jit(encode_frames, static_argnums=1)
+    parts = []
+    for i in range(0, S, chunk):
+        x = frames[i:i + chunk]
+        pad = chunk - len(x)
+        if pad:  # one program: pad the last chunk with its own first frames
+            x = np.concatenate([x, x[:1].repeat(pad, 0)])
+        parts.append(np.asarray(f(enc_params, ecfg, jnp.asarray(x)))[:chunk - pad])
+    spec = text_specs(np.asarray(scenes["block_color"]), np.asarray(scenes["bowl_color"]))
+    return {"z": jnp.asarray(np.concatenate(parts), jnp.float32), "spec": jnp.asarray(spec),
+            "y": jnp.asarray(np.asarray(scenes["success"]), jnp.float32)}
+
+
+def synth_value_loss(params, vcfg: value_mod.ValueConfig, synth: dict, table: Array, key: Array, n: int):
+    """n synthetic scenes drawn uniformly, each scored under all 16 of its scene instructions, every text in a random
+    train phrasing of ``table`` (``phrasing_table``, [4, C, C, P, 384]): success BCE on every (scene, instruction)
+    plus the listwise instruction loss on the scenes where one succeeds (``value_mod.v_listwise_loss``; rest and
+    near-miss scenes have none). -> (bce + listwise, metrics)."""
+    k_i, k_p = jax.random.split(key)
+    idx = jax.random.randint(k_i, (n,), 0, synth["z"].shape[0])  # [n]
+    spec = synth["spec"][idx]  # [n, 16, 3]
+    ph = jax.random.randint(k_p, spec.shape[:2], 0, table.shape[3])  # [n, 16]
+    c = table[spec[..., 0], spec[..., 1], spec[..., 2], ph]  # [n, 16, 384]
+    z, y = synth["z"][idx], synth["y"][idx]  # [n, N, D], [n, 16]
+    J = y.shape[1]
+    bce = value_mod.bce_loss(params, vcfg, {"z": jnp.repeat(z, J, 0), "c": c.reshape(n * J, -1),
+                                            "y": y.reshape(-1)})
+    lw = value_mod.v_listwise_loss(params, vcfg, {"z": z, "c": c, "y": y})
+    return bce + lw, {"synth_bce": bce, "synth_listwise": lw}
+
+
 def value_loss_fn(cfg: PipelineConfig):
     """The value stage's ``loss_fn(params, batch, key) -> (loss, metrics)`` for ``cfg.value_objective``.
 
@@ -763,10 +849,25 @@ def value_loss_fn(cfg: PipelineConfig):
                 hinged at td_cql_margin: cql = mean(relu(cql_gap + td_cql_margin));
                 loss = reward + v_td + td + cql_weight * cql. V never sees a success label: it learns only through
                 r and its own bootstrap.
+
+    With ``cfg.synth_weight`` > 0 (a success-BCE objective only), every step adds synth_weight times
+    ``synth_value_loss`` on batch["synth"] (``synth_device``'s scenes) to the objective's loss.
     """
     vcfg, objective, B = cfg.value, cfg.value_objective, cfg.value_train.batch
+    if cfg.synth_weight > 0 and objective not in ("bce_rank", "bce_contrast", "bce"):
+        raise PipelineError(f"synthetic scenes (synth_weight {cfg.synth_weight}) need a success-BCE value objective "
+                            f"(bce, bce_rank or bce_contrast), not {objective!r}")
 
     def loss_fn(params, batch, key):
+        if cfg.synth_weight > 0:  # the data's term plus the synthetic scenes', on keys of their own
+            key, k_syn = jax.random.split(key)
+            total, metrics = data_loss_fn(params, batch, key)
+            syn, m = synth_value_loss(params, vcfg, batch["synth"], batch["data"]["text_table"], k_syn,
+                                      cfg.synth_batch)
+            return total + cfg.synth_weight * syn, dict(metrics, **m)
+        return data_loss_fn(params, batch, key)
+
+    def data_loss_fn(params, batch, key):
         data, enc_params, wm_params = batch["data"], batch["enc"], batch.get("wm")
         if cfg.palette_augment:  # before re-phrasing, which then phrases the new colours
             key, k_aug = jax.random.split(key)
@@ -974,12 +1075,21 @@ def train_prior(cfg, data, enc_params, key, *, progress=True, log_every=100, max
 
 
 def train_value(cfg, data, enc_params, wm_params, key, *, progress=True, log_every=100, max_seconds=None,
-                resume=None):
+                resume=None, synth: dict | None = None):
+    """``synth``: ``synth_device``'s scenes, which ``cfg.synth_weight`` > 0 needs (and nothing else reads)."""
     if cfg.value_objective == "td" and wm_params is None:
         raise PipelineError("value objective 'td' bootstraps through the world model; train the world_model stage "
                             "first")
+    if (cfg.synth_weight > 0) != (synth is not None):
+        raise PipelineError(f"config {cfg.name!r} has synth_weight {cfg.synth_weight}: synthetic scenes are "
+                            + ("needed (--synth FILE)" if synth is None else "given but would not be read"))
+    if synth is not None and "text_table" not in data:
+        raise PipelineError("synthetic scenes are phrased from the phrasing table: load_device_data(..., "
+                            "phrasings=True)")
     params = jax.jit(value_mod.init, static_argnums=1)(key, cfg.value)
     batch = {"data": data, "enc": enc_params, "wm": wm_params}
+    if synth is not None:
+        batch["synth"] = synth
     return _train_with("value", cfg.value, cfg.value_train, params, value_loss_fn(cfg), batch,
                        jax.random.fold_in(key, 1), progress=progress, log_every=log_every, max_seconds=max_seconds,
                        resume=resume)
@@ -1064,10 +1174,12 @@ def _write_manifest(out: Path, manifest: dict) -> None:
 
 def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: PipelineConfig, *,
         stages=STAGES, text_table: str | None = None, progress: bool = True, command: str | None = None,
-        budgets: dict | None = None, ckpt_every: int = 500, pause_after: float | None = None) -> dict:
+        budgets: dict | None = None, ckpt_every: int = 500, pause_after: float | None = None,
+        synth: str | os.PathLike | None = None) -> dict:
     """Run the requested stages in order (skipping finished ones) and return the manifest. ``pause_after``: wall
     seconds from here (data loading and compilation included) after which the running stage saves its training
-    state and ``Paused`` is raised; running again continues."""
+    state and ``Paused`` is raised; running again continues. ``synth``: a scene file of ``envs.synth`` for the value
+    stage, which ``cfg.synth_weight`` > 0 needs; its path, digest and meta go into the manifest's value stage."""
     from jvf import data as data_mod
 
     t_start = time.perf_counter()
@@ -1090,8 +1202,25 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
 
     embed = embedder(text_table)
     print(f"[jvf] loading {len(train_eps)} training episodes of {str(data_dir)!r} onto {jax.devices()[0]}", flush=True)
+    synth_scenes = synth_info = None
+    value_due = "value" in stages and not stage_done(out, "value")
+    if value_due and (cfg.synth_weight > 0) != (synth is not None):
+        raise PipelineError(f"config {cfg.name!r} has synth_weight {cfg.synth_weight}, and synthetic scenes are "
+                            + ("not given; pass --synth FILE (python -m envs.synth)" if synth is None else
+                               "given; pass --synth-weight W > 0 to use them"))
+    if synth is not None and not value_due:
+        print(f"[jvf] --synth {str(synth)!r} is not read: the value stage is not run or already done", flush=True)
+    if value_due and synth is not None:
+        value_loss_fn(cfg)  # an objective the scenes cannot join is refused before anything trains
+        from envs import synth as synth_mod
+
+        synth_scenes, meta = load_synth(synth, env, cfg.encoder.image_size, ds.config.get("camera", "front"))
+        synth_info = {"path": str(synth), "sha256": synth_mod.file_digest(str(synth)),
+                      "scenes": int(len(synth_scenes["image"])), "meta": meta}
+        print(f"[jvf] value stage: {synth_info['scenes']} synthetic scenes from {str(synth)!r}", flush=True)
     data = load_device_data(ds, train_eps, embed, block_seg=cfg.color_augment > 0 and "value" in stages,
-                            phrasings=(cfg.paraphrase_augment > 0 or cfg.palette_augment) and "value" in stages)
+                            phrasings=(cfg.paraphrase_augment > 0 or cfg.palette_augment or synth_scenes is not None)
+                            and "value" in stages)
 
     manifest = _read_manifest(out)
     data_digest = dataset_digest(ds)
@@ -1128,7 +1257,11 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
             elif stage == "prior":
                 params, metrics, log = train_prior(cfg, data, enc_params, k, **kw)
             else:
-                params, metrics, log = train_value(cfg, data, enc_params, wm_params, k, **kw)
+                syn = None
+                if synth_scenes is not None:
+                    print(f"[jvf] value stage: encoding the {synth_info['scenes']} synthetic scenes", flush=True)
+                    syn = synth_device(synth_scenes, enc_params, cfg.encoder)
+                params, metrics, log = train_value(cfg, data, enc_params, wm_params, k, synth=syn, **kw)
             checkpoint.save(str(out / stage), metrics["steps_done"], jax.device_get(params), STAGE_CFG[stage][1](cfg),
                             metrics=metrics)
             checkpoint.atomic_write(str(out / stage / "train_log.json"), json.dumps(log, indent=1).encode())
@@ -1136,6 +1269,8 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
             manifest["stages"][stage] = {
                 "metrics": metrics, "git_revision": revision, "command": command or " ".join(sys.argv),
                 "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+            if stage == "value" and synth_info is not None:
+                manifest["stages"][stage]["synth"] = synth_info
             _write_manifest(out, manifest)
             try:  # cosmetic: a failed plot never leaves the stage half-recorded
                 train.save_loss_plot(log, str(out / stage / "loss.png"), title=f"{env} {stage} ({cfg.name})")
@@ -1187,6 +1322,13 @@ def main(argv=None) -> int:
     ap.add_argument("--value-trunk", default=None, choices=value_mod._TRUNKS,
                     help="value trunk: instruction-queried attention pooling, or per-token FiLM with max pooling "
                          "(default: the config's, attention)")
+    ap.add_argument("--synth", default=None,
+                    help="value stage: a scene file of `python -m envs.synth` (posed layouts of this env, frame size "
+                         "and camera) added to the value's training data")
+    ap.add_argument("--synth-weight", type=float, default=1.0,
+                    help="weight of the synthetic-scene term with --synth (default 1)")
+    ap.add_argument("--synth-batch", type=int, default=None,
+                    help="synthetic scenes per value step with --synth (default: the config's, 32)")
     ap.add_argument("--budget", default="",
                     help="per-stage training-time caps in s, compilation excluded, e.g. encoder=40,world_model=90")
     ap.add_argument("--ckpt-every", type=int, default=500, help="mid-stage checkpoint period (steps)")
@@ -1216,13 +1358,21 @@ def main(argv=None) -> int:
             if args.wm_rollout_steps < 1:
                 raise PipelineError(f"--wm-rollout-steps must be >= 1, got {args.wm_rollout_steps}")
             cfg = dataclasses.replace(cfg, wm=dataclasses.replace(cfg.wm, rollout_steps=args.wm_rollout_steps))
+        if args.synth is not None:
+            if not args.synth_weight > 0:
+                raise PipelineError(f"--synth-weight must be > 0 with --synth, got {args.synth_weight}")
+            cfg = dataclasses.replace(cfg, synth_weight=args.synth_weight)
+        elif args.synth_batch is not None:
+            raise PipelineError("--synth-batch needs --synth FILE")
+        if args.synth_batch is not None:
+            cfg = dataclasses.replace(cfg, synth_batch=args.synth_batch)
         stages = [s for s in args.stages.split(",") if s]
         try:
             budgets = {k: float(v) for k, v in (item.split("=") for item in args.budget.split(",") if item)}
         except ValueError:
             raise PipelineError(f"--budget must look like encoder=40,world_model=90, got {args.budget!r}") from None
         run(args.env, args.data, args.out, cfg, stages=stages, text_table=args.text_table, budgets=budgets,
-            ckpt_every=args.ckpt_every, pause_after=args.pause_after,
+            ckpt_every=args.ckpt_every, pause_after=args.pause_after, synth=args.synth,
             progress=not args.no_progress, command="python -m jvf.pipeline " + " ".join(argv or sys.argv[1:]))
     except Paused as e:
         print(f"[jvf] {e}", flush=True)

@@ -42,6 +42,23 @@ def test_every_posed_scene_meets_its_own_instruction_and_not_the_near_misses(sce
         assert not y[k, task == TASK_IDS["pick"]].any()
 
 
+def test_envs_synth_cli_writes_the_same_scenes_as_a_checked_file(scenes, tmp_path):
+    from envs import synth
+    from jvf import pipeline
+
+    out = tmp_path / "s.npz"  # the fixture's program (same n, chunk, size and seed): nothing new compiles
+    assert synth.main(["--env", "pick", "--scenes", str(N), "--chunk", str(N), "--image-size", "16",
+                       "--out", str(out)]) == 0
+    got, meta = synth.load(str(out))
+    assert (meta["env"], meta["n"], meta["image_size"], meta["camera"]) == ("pick", N, 16, "front")
+    assert sum(meta["mode_counts"].values()) == N and meta["command"].startswith("python -m envs.synth")
+    for k in ("image", "success", "block_color", "bowl_color", "own"):
+        np.testing.assert_array_equal(got[k], scenes[k])
+    assert pipeline.load_synth(out, "pick", 16, "front")[0]["image"].shape == (N, 16, 16, 3)
+    with pytest.raises(pipeline.PipelineError, match="image_size"):
+        pipeline.load_synth(out, "pick", 64, "front")
+
+
 def test_posed_scenes_render_the_scene_colours(scenes):
     img = scenes["image"]
     assert img.shape == (N, 16, 16, 3) and img.dtype == np.uint8
