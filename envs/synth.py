@@ -257,6 +257,8 @@ def main(argv=None) -> int:
     ap.add_argument("--camera", default="front")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--chunk", type=int, default=256, help="scenes per compiled call")
+    ap.add_argument("--cache-dir", default=None,
+                    help="read (or keep) the scenes in generate's cache, keyed by every argument that changes them")
     args = ap.parse_args(argv)
     from envs.registry import ENV_NAMES
     from envs.scene import CAMERAS
@@ -276,7 +278,7 @@ def main(argv=None) -> int:
         ap.error(f"{args.out!r} exists; choose another --out or delete it")
     t0 = time.time()
     scenes = generate(args.env, args.split, args.scenes, args.seed, image_size=args.image_size, camera=args.camera,
-                      chunk=min(args.chunk, args.scenes))
+                      chunk=min(args.chunk, args.scenes), cache_dir=args.cache_dir)
     counts = {m: int((scenes["mode"] == i).sum()) for i, m in enumerate(MODES)}
     meta = {"env": args.env, "split": args.split, "image_size": args.image_size, "camera": args.camera,
             "seed": args.seed, "n": args.scenes, "chunk": min(args.chunk, args.scenes), "ik_iters": IK_ITERS,

@@ -18,6 +18,13 @@ success AUC (real and imagined latents), own instruction first among the 16 scen
 (with the share of misses that pick the same task on another block), and progress rho. Own-first is also scored with
 every scene instruction in its task's first template (the colour words alone differ) and on the training episodes
 (what the value learned, against what generalises). Writes the JSON (``--out``) and a markdown table beside it.
+
+``--synth FILE --synth-weights 0,1`` also crosses every variant with the weights of the synthetic-scene term
+(``jvf.pipeline.synth_value_loss`` on a scene file of ``envs.synth``; weight 0 trains without the scenes; work dirs
+get a ``_synth<w>`` suffix for w > 0):
+
+    python -m experiments.color_augment --ckpt checkpoints/pick --data DATA --augment 0 --synth SCENES.npz \
+        --synth-weights 0,1 --eval-data OTHER_DATA --out experiments/results/synth_pipeline_value_pick_cpu.json
 """
 from __future__ import annotations
 
@@ -33,6 +40,11 @@ from experiments.value_objectives import FROZEN, _dirty_files, _fmt, prepare
 from jvf import checkpoint, evaluate, pipeline
 
 
+def _synth_cell(r: dict) -> str:
+    s = r.get("synth")
+    return "none" if not s else f"{s['scenes']} ({r['synth_weight']:g})"
+
+
 def markdown(res: dict) -> str:
     lines = markdown_head(f"Colour augmentation of the value trained on `{res['data']}`, scored on {scored_on(res)}",
                           res) + [
@@ -41,14 +53,16 @@ def markdown(res: dict) -> str:
              f"frozen encoder and world model of `{res['ckpt']}` (trained on this dataset: "
              f"{res['same_data_as_ckpt']}); {res['train_episodes']} training and {res['heldout_episodes']} held-out "
              f"episodes (scored); {res['provenance']['device']} ({res['provenance']['backend']}).", "",
-             "| value trunk | color_augment | shift px | paraphrase | AUC real | AUC imagined | own instruction first "
-             "| own first, one template per task | own first, training episodes | misses: same task, other block | "
-             "progress rho | success states | train s |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| value trunk | color_augment | shift px | paraphrase | synthetic scenes (weight) | AUC real | "
+             "AUC imagined | own instruction first | own first, one template per task | own first, training episodes "
+             "| misses: same task, other block | progress rho | success states | train s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         m = r["metrics"]
         mode = "" if not r["color_augment"] or r.get("color_augment_mode", "permute") == "permute" else " (palette)"
         lines.append(f"| {r.get('trunk', 'attention')} | {r['color_augment']}{mode} | {r.get('shift_augment', 0)} | "
-                     f"{r.get('paraphrase_augment', 0)} | {_fmt(m.get('auc_real'))} | {_fmt(m.get('auc_imagined'))} | "
+                     f"{r.get('paraphrase_augment', 0)} | {_synth_cell(r)} | {_fmt(m.get('auc_real'))} | "
+                     f"{_fmt(m.get('auc_imagined'))} | "
                      f"{_fmt(m.get('own_ranks_first'))} | {_fmt(r.get('own_first_fixed_phrasing'))} | "
                      f"{_fmt(r.get('own_first_training_episodes'))} | "
                      f"{_fmt(m.get('not_first_same_task_other_object'))} | "
@@ -85,6 +99,10 @@ def main(argv=None) -> int:
     ap.add_argument("--eval-data", default=None,
                     help="score on every episode of this other dataset (fresh scenes) instead of --data's held-out "
                          "episodes")
+    ap.add_argument("--synth", default=None, help="a scene file of `python -m envs.synth` for --synth-weights > 0")
+    ap.add_argument("--synth-weights", default="0",
+                    help="comma-separated weights of the synthetic-scene term, each crossed with every variant "
+                         "(0: without the scenes; > 0 needs --synth)")
     ap.add_argument("--text-table", default=None)
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
@@ -103,6 +121,14 @@ def main(argv=None) -> int:
         return fail(f"--augment must be comma-separated numbers in [0, 1], got {args.augment!r}")
     if not shares or any(not 0.0 <= p <= 1.0 for p in shares):
         return fail(f"--augment must be comma-separated numbers in [0, 1], got {args.augment!r}")
+    try:
+        synth_ws = [float(x) for x in args.synth_weights.split(",") if x]
+    except ValueError:
+        return fail(f"--synth-weights must be comma-separated numbers >= 0, got {args.synth_weights!r}")
+    if not synth_ws or any(not w >= 0 for w in synth_ws):
+        return fail(f"--synth-weights must be comma-separated numbers >= 0, got {args.synth_weights!r}")
+    if any(w > 0 for w in synth_ws) and args.synth is None:
+        return fail("--synth-weights > 0 needs --synth FILE (python -m envs.synth)")
     ckpt, data_dir = Path(args.ckpt), Path(args.data)
     src = pipeline._read_manifest(ckpt)
     if not src or any(not pipeline.stage_done(ckpt, s) for s in FROZEN):
@@ -147,20 +173,21 @@ def main(argv=None) -> int:
     command = "python -m experiments.color_augment " + " ".join(argv)
 
     runs = []
-    for trunk, p in ((t, p) for t in trunks for p in shares):
+    for trunk, p, w in ((t, p, w) for t in trunks for p in shares for w in synth_ws):
         out = work / (f"aug_{p:g}" + ("" if trunk == "attention" else f"_{trunk}")
+                      + (f"_synth{w:g}" if w > 0 else "")
                       + (f"_shift{base.shift_augment}" if base.shift_augment else "")
                       + (f"_para{base.paraphrase_augment:g}" if base.paraphrase_augment else "")
                       + ("_palette" if p > 0 and base.color_augment_mode == "palette" else ""))
         prepare(ckpt, out, src)
-        cfg = dataclasses.replace(pipeline.with_value_trunk(base, trunk), color_augment=p)
-        print(f"[jvf] value stage with trunk {trunk}, color_augment={p:g} -> {out}", flush=True)
+        cfg = dataclasses.replace(pipeline.with_value_trunk(base, trunk), color_augment=p, synth_weight=w)
+        print(f"[jvf] value stage with trunk {trunk}, color_augment={p:g}, synth weight {w:g} -> {out}", flush=True)
         try:
             man = pipeline.run(src["env"], data_dir, out, cfg, stages=["value"], text_table=args.text_table,
-                               progress=not args.no_progress, command=command)
+                               progress=not args.no_progress, command=command, synth=args.synth if w > 0 else None)
         except (pipeline.PipelineError, checkpoint.CheckpointError) as e:
             return fail(str(e))
-        runs.append((trunk, p, cfg.value, out, man["stages"]["value"]))
+        runs.append((trunk, p, w, cfg.value, out, man["stages"]["value"]))
 
     train_eps, held_eps = pipeline.split_episodes(len(ds), base.heldout_fraction)
     from jvf.language import embedder
@@ -176,7 +203,7 @@ def main(argv=None) -> int:
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
     wm_params, wcfg = pipeline.load_stage(ckpt, "world_model")
     rows = []
-    for trunk, p, expected, out, st in runs:
+    for trunk, p, w, expected, out, st in runs:
         v_params, vcfg = pipeline.load_stage(out, "value", expected)
         print(f"[jvf] evaluating trunk {trunk}, color_augment={p:g} on {len(held_eps)} held-out episodes, then "
               f"with one template per task, then on the {len(train_eps)} training episodes", flush=True)
@@ -187,7 +214,8 @@ def main(argv=None) -> int:
         m, m_fixed, m_train = score(held), score(held_fixed), score(train_data)
         rows.append({"trunk": trunk, "color_augment": p, "color_augment_mode": base.color_augment_mode,
                      "shift_augment": base.shift_augment,
-                     "paraphrase_augment": base.paraphrase_augment, "metrics": m,
+                     "paraphrase_augment": base.paraphrase_augment, "synth_weight": w, "synth": st.get("synth"),
+                     "metrics": m,
                      "own_first_fixed_phrasing": m_fixed.get("own_ranks_first"),
                      "own_first_training_episodes": m_train.get("own_ranks_first"),
                      "train_seconds": st["metrics"]["seconds"],

@@ -15,6 +15,12 @@ ENV=${1:-drawer}; EPISODES=${2:-1024}; TAG=gpu_run
 T=.jvf_text/minilm_table.npz; D=/tmp/data/$ENV; C=${CKPT_ROOT:-gpu_checkpoints}/$ENV  # never the shipped checkpoints/
 step data "${DATA_S:-140}" python3 -m jvf.data generate --env "$ENV" --episodes "$EPISODES" --batch 256 \
   --shard-episodes 256 --camera "${CAMERA:-front}" --out "$D" --no-progress --log-fraction 0.004 --log-dir "$OUT/mcap"
+# SYNTH_N > 0: that many posed scenes of the env (envs.synth, the data's camera and frame size) join the value stage
+# (jvf.pipeline --synth; SYNTH_S is the step's limit, SYNTH_WEIGHT the term's weight).
+SY=/tmp/data/${ENV}_synth${SYNTH_N:-0}.npz
+[ "${SYNTH_N:-0}" -gt 0 ] && [ ! -f "$SY" ] && step synth "${SYNTH_S:-90}" python3 -m envs.synth --env "$ENV" \
+  --scenes "$SYNTH_N" --image-size "${IMAGE_SIZE:-64}" --camera "${CAMERA:-front}" --out "$SY"
+[ "${SYNTH_N:-0}" -gt 0 ] && TRAIN_ARGS="${TRAIN_ARGS:-} --synth $SY --synth-weight ${SYNTH_WEIGHT:-1}"
 # BUDGET caps each stage's training time (compilation excluded; a cut stage is final); BUDGET= (empty) trains the
 # configured steps. The stage pauses cleanly 20 s before the step's limit; on the same warm machine, the next call
 # continues it (jvf.pipeline --pause-after, exit code 3 = paused).

@@ -5,7 +5,6 @@ program compiles; ``tests/test_synth_scenes.py`` checks the generator itself aga
 from __future__ import annotations
 
 import json
-import shutil
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +14,7 @@ import pytest
 from envs import synth
 from jvf import pipeline
 from jvf import value as value_mod
+from test_value_objectives import _frozen_copy  # encoder and world model only, no manifest
 
 
 def fake_scenes(path, n=24, hw=16, env="drawer", camera="front", seed=0):
@@ -104,15 +104,6 @@ def test_synth_value_loss_is_bce_plus_listwise_over_the_scene_texts():
     assert float(sum(jnp.abs(x).sum() for x in jax.tree_util.tree_leaves(g))) > 0
 
 
-def _frozen_copy(tiny_out, dst):
-    """dst holds tiny_out's encoder and world model and a manifest without configs: the value stage trains anew."""
-    dst.mkdir(parents=True)
-    for stage in ("encoder", "world_model"):
-        shutil.copytree(tiny_out / stage, dst / stage, ignore=shutil.ignore_patterns(pipeline.TRAIN_STATE))
-    (dst / pipeline.MANIFEST).write_text(json.dumps({"data_config": {"camera": "front"}}))
-    return dst
-
-
 def test_value_stage_trains_on_synthetic_scenes_and_records_them(tiny_run, tmp_path):
     ds, out, cfg, _ = tiny_run
     scenes = fake_scenes(tmp_path / "s.npz", n=40)
@@ -126,11 +117,9 @@ def test_value_stage_trains_on_synthetic_scenes_and_records_them(tiny_run, tmp_p
     assert "synth_bce" in json.dumps(row) and np.isfinite(man["stages"]["value"]["metrics"]["loss"])
     params, vcfg = pipeline.load_stage(dst, "value", cfg.value)
     assert vcfg == cfg.value
-    # the same seed without the scenes trains other weights (the term is read)
-    plain = pipeline.run("drawer", ds, _frozen_copy(out, tmp_path / "p"), cfg, stages=["value"], progress=False,
-                         command="test")
-    assert "synth" not in plain["stages"]["value"]
-    p0, _ = pipeline.load_stage(tmp_path / "p", "value", cfg.value)
+    # the session run's value stage had the same data, frozen stages and key but no scenes: other weights
+    assert "synth" not in pipeline._read_manifest(out)["stages"]["value"]
+    p0, _ = pipeline.load_stage(out, "value", cfg.value)
     assert any(not np.allclose(a, b) for a, b in zip(jax.tree_util.tree_leaves(p0), jax.tree_util.tree_leaves(params)))
 
 
@@ -151,13 +140,12 @@ def test_synthetic_scenes_that_do_not_fit_are_refused_before_training(tiny_run, 
     cut = tmp_path / "cut.npz"
     cut.write_bytes((tmp_path / "ok.npz").read_bytes()[:500])
     dst = _frozen_copy(out, tmp_path / "cli")
-    before = (dst / pipeline.MANIFEST).read_bytes()
     argv = ["--env", "drawer", "--data", str(ds), "--out", str(dst), "--config", "tiny", "--stages", "value",
             "--no-progress"]
     assert pipeline.main(argv + ["--synth", str(cut)]) == 2  # corrupt: a clear error, exit 2, nothing written
     assert pipeline.main(argv + ["--synth", str(tmp_path / "ok.npz"), "--synth-weight", "0"]) == 2
     assert pipeline.main(argv + ["--synth-batch", "4"]) == 2  # needs --synth
-    assert (dst / pipeline.MANIFEST).read_bytes() == before and not (dst / "value").exists()
+    assert not (dst / pipeline.MANIFEST).exists() and not (dst / "value").exists()
 
 
 def test_small_w256_is_small_with_256_wide_tokens_everywhere():

@@ -106,6 +106,18 @@ def test_colour_augment_experiment_trains_each_share_and_refuses_maskless_data(t
     assert "--augment must be" in capsys.readouterr().err
     assert color_augment.main(argv + ["--eval-data", str(ds)]) == 2  # refused before any training
     assert "--eval-data must be another dataset" in capsys.readouterr().err
+    assert color_augment.main(argv[:8] + ["--synth-weights", "0,1"]) == 2
+    assert "needs --synth FILE" in capsys.readouterr().err
+    # Crossed with the synthetic-scene term: weight 0 is the plain share-0 run above (reused), weight 1 a new stage.
+    from test_pipeline_synth import fake_scenes
+
+    scenes = fake_scenes(tmp_path / "s.npz", n=20)
+    argv_s = argv[:8] + ["--augment", "0", "--synth", str(scenes), "--synth-weights", "0,1"] + argv[10:]
+    assert color_augment.main(argv_s) == 0
+    rows = json.loads(res_path.read_text())["rows"]
+    assert [(r["synth_weight"], (r["synth"] or {}).get("scenes")) for r in rows] == [(0.0, None), (1.0, 20)]
+    assert rows[1]["checkpoint_dir"].endswith("aug_0_synth1") and "synth_bce" in rows[1]["train_final_metrics"]
+    assert "| 20 (1) |" in (tmp_path / "res.md").read_text()
 
 
 def test_cli_flag_round_trips_and_another_objective_is_refused(tiny_run, tmp_path, capsys):
