@@ -46,8 +46,8 @@ def _synth_cell(r: dict) -> str:
 
 
 def markdown(res: dict) -> str:
-    lines = markdown_head(f"Colour augmentation of the value trained on `{res['data']}`, scored on {scored_on(res)}",
-                          res) + [
+    what = "Colour augmentation" + (" and synthetic scenes" if any(r.get("synth") for r in res["rows"]) else "")
+    lines = markdown_head(f"{what} of the value trained on `{res['data']}`, scored on {scored_on(res)}", res) + [
              f"Git revision {res['provenance']['git_revision']}; config `{res['config']}`, objective "
              f"`{res['objective']}`, value stage {res['steps']} steps, batch {res['batch']}, seed {res['seed']}, on the "
              f"frozen encoder and world model of `{res['ckpt']}` (trained on this dataset: "
