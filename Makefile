@@ -11,7 +11,7 @@ export JAX_COMPILATION_CACHE_DIR ?= $(HOME)/.cache/jvf/jax
 export PYTHONUNBUFFERED := 1
 
 .PHONY: install test demo bench bench-env bench-data bench-wm bench-prior bench-plan data expert-eval env-grid clean \
-	train-world-model train-prior train-value train-all eval-offline eval-closed-loop text-table soak
+	synth-scenes train-world-model train-prior train-value train-all eval-offline eval-closed-loop text-table soak
 
 $(STAMP): pyproject.toml
 	@echo "[jvf] installing into $(VENV) (first run only)"
@@ -38,8 +38,15 @@ CKPT_DIR ?= checkpoints/$(ENV)
 IMAGE_SIZE := $(if $(filter tiny,$(CONFIG)),16,64)
 # BUDGET=encoder=300,world_model=540 caps a stage's training time in s (compilation excluded); a cut stage is final.
 # PAUSE_AFTER=580 saves the running stage and exits (code 3) after that many wall seconds; the same command continues.
+# SYNTH=FILE adds a scene file of `make synth-scenes` to the value stage (jvf.pipeline --synth).
+SCENES  ?= 4096
+SYNTH_FILE ?= data/$(ENV)_synth$(SCENES).npz
 TRAIN := $(PYTHON) -m jvf.pipeline --env $(ENV) --data $(DATA_DIR) --out $(CKPT_DIR) --config $(CONFIG) \
-	$(if $(BUDGET),--budget $(BUDGET)) $(if $(PAUSE_AFTER),--pause-after $(PAUSE_AFTER))
+	$(if $(BUDGET),--budget $(BUDGET)) $(if $(PAUSE_AFTER),--pause-after $(PAUSE_AFTER)) $(if $(SYNTH),--synth $(SYNTH))
+
+# SCENES posed, rendered and labelled layouts of ENV (envs.synth), for SYNTH=... of the training targets.
+synth-scenes: $(STAMP)
+	$(PYTHON) -m envs.synth --env $(ENV) --scenes $(SCENES) --image-size $(IMAGE_SIZE) --out $(SYNTH_FILE)
 
 data: $(STAMP)
 	$(PYTHON) -m jvf.data generate --env $(ENV) --episodes $(EPISODES) --out $(DATA_DIR) --image-size $(IMAGE_SIZE)
