@@ -40,7 +40,7 @@ _GENERATORS: dict = {}  # (env, split, image size, camera) -> make_generator's j
 GRIP_HELD = 0.5  # per-finger slide 0.02 m: the pads touch a 4 cm block
 FORMAT = "jvf.synth/1"
 # field -> (dtype kind, trailing shape; None = any): what a scene file must hold for jvf.pipeline's value stage
-REQUIRED = {"image": ("u", None), "success": ("b", (16,)), "block_color": ("i", (3,)), "bowl_color": ("i", (2,)),
+REQUIRED = {"image": ("u1", None), "success": ("b", (16,)), "block_color": ("i", (3,)), "bowl_color": ("i", (2,)),
             "mode": ("i", ()), "own": ("i", ())}
 
 
@@ -197,8 +197,14 @@ def save(path: str, scenes: dict, meta: dict) -> None:
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
     tmp = os.path.join(d, f".{os.path.basename(path)}.{os.getpid()}.tmp.npz")
-    np.savez(tmp, meta=np.asarray(json.dumps(dict(meta, format=FORMAT))), **scenes)
-    os.replace(tmp, path)
+    try:
+        np.savez(tmp, meta=np.asarray(json.dumps(dict(meta, format=FORMAT))), **scenes)
+        os.link(tmp, path)  # fails if path appeared meanwhile: never replaced
+    except FileExistsError:
+        raise SynthError(f"{path!r} exists; choose another --out or delete it") from None
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def load(path: str) -> tuple[dict, dict]:
@@ -224,7 +230,8 @@ def load(path: str) -> tuple[dict, dict]:
         if k not in scenes:
             raise SynthError(f"scene file {path!r} lacks field {k!r}")
         a = scenes[k]
-        if a.dtype.kind != kind or (trail is not None and a.shape[1:] != trail) or a.ndim < 1:
+        if not (a.dtype.kind == kind or a.dtype.str[1:] == kind) or (trail is not None and a.shape[1:] != trail) \
+                or a.ndim < 1:
             raise SynthError(f"scene file {path!r}: field {k!r} is {a.dtype}{list(a.shape)}, expected kind "
                              f"{kind!r} with trailing shape {trail}")
         n = len(a) if n is None else n
@@ -280,6 +287,7 @@ def main(argv=None) -> int:
     meta = {"env": args.env, "split": args.split, "image_size": args.image_size, "camera": args.camera,
             "seed": args.seed, "n": args.scenes, "chunk": min(args.chunk, args.scenes), "ik_iters": IK_ITERS,
             "modes": list(MODES), "mode_counts": counts, "git_revision": _git_revision(),
+            "cache_dir": args.cache_dir,  # scenes found there were made by the code of that earlier run
             "command": "python -m envs.synth " + " ".join(sys.argv[1:] if argv is None else argv),
             "seconds": round(time.time() - t0, 1)}
     save(args.out, scenes, meta)

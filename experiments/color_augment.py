@@ -170,6 +170,13 @@ def main(argv=None) -> int:
         if eval_digest == digest or eval_ds.config["env"] != ds.config["env"]:
             return fail("--eval-data must be another dataset of the same env")
     work = Path(args.work) if args.work else Path("runs") / "color_augment" / data_dir.name
+    synth_digest = None
+    if args.synth is not None and any(w > 0 for w in synth_ws):
+        from envs import synth as synth_mod
+
+        if not Path(args.synth).is_file():
+            return fail(f"no scene file {args.synth!r} (make one with `python -m envs.synth`)")
+        synth_digest = synth_mod.file_digest(args.synth)
     command = "python -m experiments.color_augment " + " ".join(argv)
 
     runs = []
@@ -187,7 +194,11 @@ def main(argv=None) -> int:
                                progress=not args.no_progress, command=command, synth=args.synth if w > 0 else None)
         except (pipeline.PipelineError, checkpoint.CheckpointError) as e:
             return fail(str(e))
-        runs.append((trunk, p, w, cfg.value, out, man["stages"]["value"]))
+        st = man["stages"]["value"]
+        if w > 0 and (st.get("synth") or {}).get("sha256") != synth_digest:  # a finished stage of other scenes
+            return fail(f"{out} holds a value stage trained on other synthetic scenes than {args.synth!r}; delete it "
+                        "or choose another --work")
+        runs.append((trunk, p, w, cfg.value, out, st))
 
     train_eps, held_eps = pipeline.split_episodes(len(ds), base.heldout_fraction)
     from jvf.language import embedder

@@ -17,7 +17,7 @@ step data "${DATA_S:-140}" python3 -m jvf.data generate --env "$ENV" --episodes 
   --shard-episodes 256 --camera "${CAMERA:-front}" --out "$D" --no-progress --log-fraction 0.004 --log-dir "$OUT/mcap"
 # SYNTH_N > 0: that many posed scenes of the env (envs.synth, the data's camera and frame size) join the value stage
 # (jvf.pipeline --synth; SYNTH_S is the step's limit, SYNTH_WEIGHT the term's weight).
-SY=/tmp/data/${ENV}_synth${SYNTH_N:-0}.npz
+SY=/tmp/data/${ENV}_synth${SYNTH_N:-0}_${IMAGE_SIZE:-64}px_${CAMERA:-front}.npz
 [ "${SYNTH_N:-0}" -gt 0 ] && [ ! -f "$SY" ] && step synth "${SYNTH_S:-90}" python3 -m envs.synth --env "$ENV" \
   --scenes "$SYNTH_N" --image-size "${IMAGE_SIZE:-64}" --camera "${CAMERA:-front}" --out "$SY"
 [ "${SYNTH_N:-0}" -gt 0 ] && TRAIN_ARGS="${TRAIN_ARGS:-} --synth $SY --synth-weight ${SYNTH_WEIGHT:-1}"

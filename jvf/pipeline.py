@@ -768,9 +768,11 @@ def td_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: Array,
 # --------------------------------------------------------------------------------------------------------------------
 # Synthetic scenes (value stage): envs.synth's posed layouts, one per scene
 # --------------------------------------------------------------------------------------------------------------------
-def load_synth(path: str | os.PathLike, env: str, image_size: int, camera: str) -> tuple[dict, dict]:
+def load_synth(path: str | os.PathLike, env: str, image_size: int, camera: str,
+               split: str = "train") -> tuple[dict, dict]:
     """A scene file of ``envs.synth`` for the value stage -> (scenes, meta), checked against what the stage reads:
-    the env, the frame size and the camera of the dataset. PipelineError names any mismatch or corruption."""
+    the env, the frame size, the camera and the scene split of the dataset (a held-out split's colours or layouts
+    must not leak into training). PipelineError names any mismatch or corruption."""
     from envs import synth
     from envs.splits import COLOR_NAMES
 
@@ -778,7 +780,7 @@ def load_synth(path: str | os.PathLike, env: str, image_size: int, camera: str) 
         scenes, meta = synth.load(str(path))
     except synth.SynthError as e:
         raise PipelineError(f"synthetic scenes: {e}") from None
-    want = {"env": env, "image_size": image_size, "camera": camera}
+    want = {"env": env, "image_size": image_size, "camera": camera, "split": split}
     got = {k: meta.get(k) for k in want}
     if got != want:
         raise PipelineError(f"synthetic scenes {str(path)!r} are {got}, but the value stage reads {want}")
@@ -788,6 +790,25 @@ def load_synth(path: str | os.PathLike, env: str, image_size: int, camera: str) 
     if max(int(scenes["block_color"].max()), int(scenes["bowl_color"].max())) >= len(COLOR_NAMES):
         raise PipelineError(f"synthetic scenes {str(path)!r} name colours outside the {len(COLOR_NAMES)} known")
     return scenes, meta
+
+
+SYNTH_SOURCE = "synth_source.json"  # in a value stage's train_state: the scenes its paused state was trained with
+
+
+def _check_synth_resume(state_dir: Path, out: Path, synth_info: dict | None, weight: float) -> None:
+    """A paused value stage resumes only with the scene file (by digest) and weight it started with; a fresh start
+    records them beside its training state."""
+    now = {"sha256": synth_info["sha256"] if synth_info else None, "weight": float(weight)}
+    rec = state_dir / SYNTH_SOURCE
+    if checkpoint.latest_step(str(state_dir)) is not None:
+        old = json.loads(rec.read_text()) if rec.is_file() else {"sha256": None, "weight": 0.0}
+        if old != now:
+            raise PipelineError(f"the paused value stage in {str(out)!r} was started with synthetic scenes {old}, "
+                                f"not {now}; resume it with the same --synth and --synth-weight, or delete "
+                                f"{str(state_dir)!r}")
+        return
+    state_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint.atomic_write(str(rec), json.dumps(now).encode())
 
 
 def synth_device(scenes: dict, enc_params, ecfg: enc.EncoderConfig, chunk: int = 256) -> dict:
@@ -1214,7 +1235,9 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
         value_loss_fn(cfg)  # an objective the scenes cannot join is refused before anything trains
         from envs import synth as synth_mod
 
-        synth_scenes, meta = load_synth(synth, env, cfg.encoder.image_size, ds.config.get("camera", "front"))
+        split = ds.config.get("split", "train")
+        synth_scenes, meta = load_synth(synth, env, cfg.encoder.image_size, ds.config.get("camera", "front"),
+                                        "train" if split == "heldout_paraphrase" else split)
         synth_info = {"path": str(synth), "sha256": synth_mod.file_digest(str(synth)),
                       "scenes": int(len(synth_scenes["image"])), "meta": meta}
         print(f"[jvf] value stage: {synth_info['scenes']} synthetic scenes from {str(synth)!r}", flush=True)
@@ -1257,6 +1280,9 @@ def run(env: str, data_dir: str | os.PathLike, out: str | os.PathLike, cfg: Pipe
             elif stage == "prior":
                 params, metrics, log = train_prior(cfg, data, enc_params, k, **kw)
             else:
+                if enc_params is None:
+                    raise PipelineError("stage 'value' needs the encoder; run the encoder stage first")
+                _check_synth_resume(resume.dir, out, synth_info, cfg.synth_weight)
                 syn = None
                 if synth_scenes is not None:
                     print(f"[jvf] value stage: encoding the {synth_info['scenes']} synthetic scenes", flush=True)
@@ -1325,7 +1351,7 @@ def main(argv=None) -> int:
     ap.add_argument("--synth", default=None,
                     help="value stage: a scene file of `python -m envs.synth` (posed layouts of this env, frame size "
                          "and camera) added to the value's training data")
-    ap.add_argument("--synth-weight", type=float, default=1.0,
+    ap.add_argument("--synth-weight", type=float, default=None,
                     help="weight of the synthetic-scene term with --synth (default 1)")
     ap.add_argument("--synth-batch", type=int, default=None,
                     help="synthetic scenes per value step with --synth (default: the config's, 32)")
@@ -1359,11 +1385,12 @@ def main(argv=None) -> int:
                 raise PipelineError(f"--wm-rollout-steps must be >= 1, got {args.wm_rollout_steps}")
             cfg = dataclasses.replace(cfg, wm=dataclasses.replace(cfg.wm, rollout_steps=args.wm_rollout_steps))
         if args.synth is not None:
-            if not args.synth_weight > 0:
-                raise PipelineError(f"--synth-weight must be > 0 with --synth, got {args.synth_weight}")
-            cfg = dataclasses.replace(cfg, synth_weight=args.synth_weight)
-        elif args.synth_batch is not None:
-            raise PipelineError("--synth-batch needs --synth FILE")
+            w = 1.0 if args.synth_weight is None else args.synth_weight
+            if not w > 0:
+                raise PipelineError(f"--synth-weight must be > 0 with --synth, got {w}")
+            cfg = dataclasses.replace(cfg, synth_weight=w)
+        elif args.synth_batch is not None or args.synth_weight is not None:
+            raise PipelineError("--synth-batch and --synth-weight need --synth FILE")
         if args.synth_batch is not None:
             cfg = dataclasses.replace(cfg, synth_batch=args.synth_batch)
         stages = [s for s in args.stages.split(",") if s]

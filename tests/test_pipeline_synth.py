@@ -17,7 +17,7 @@ from jvf import value as value_mod
 from test_value_objectives import _frozen_copy  # encoder and world model only, no manifest
 
 
-def fake_scenes(path, n=24, hw=16, env="drawer", camera="front", seed=0):
+def fake_scenes(path, n=24, hw=16, env="drawer", camera="front", seed=0, split="train"):
     """A scene file of n random frames; scene k succeeds at instruction k % 17 (none when it is 16)."""
     rng = np.random.default_rng(seed)
     own = (np.arange(n) % 17).astype(np.int32)
@@ -28,7 +28,8 @@ def fake_scenes(path, n=24, hw=16, env="drawer", camera="front", seed=0):
               "block_color": np.tile(np.arange(3, dtype=np.int32), (n, 1)),
               "bowl_color": np.tile(np.array([3, 4], np.int32), (n, 1)),
               "mode": np.zeros(n, np.int32), "own": own}
-    synth.save(str(path), scenes, {"env": env, "image_size": hw, "camera": camera, "n": n, "command": "test"})
+    synth.save(str(path), scenes, {"env": env, "image_size": hw, "camera": camera, "split": split, "n": n,
+                                   "command": "test"})
     return path
 
 
@@ -61,6 +62,10 @@ def test_scene_files_round_trip_and_refuse_bad_input(tmp_path):
     synth.save(str(tmp_path / "shape.npz"), bad, {"env": "drawer"})
     with pytest.raises(synth.SynthError, match="'success'"):
         synth.load(str(tmp_path / "shape.npz"))
+    synth.save(str(tmp_path / "u16.npz"), dict(scenes, image=scenes["image"].astype(np.uint16)), {"env": "drawer"})
+    with pytest.raises(synth.SynthError, match="'image'"):  # frames are uint8, or they would be mis-scaled
+        synth.load(str(tmp_path / "u16.npz"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.npz", "plain.npz", "s.npz", "shape.npz", "u16.npz"]
     with pytest.raises(SystemExit):  # an unknown env is refused before anything compiles or is written
         synth.main(["--env", "nope", "--scenes", "4", "--out", str(tmp_path / "x.npz")])
     with pytest.raises(SystemExit):
@@ -69,39 +74,59 @@ def test_scene_files_round_trip_and_refuse_bad_input(tmp_path):
 
 
 def test_synth_value_loss_is_bce_plus_listwise_over_the_scene_texts():
-    """One scene and one phrasing: the sample and the texts are fixed, so the loss must equal the two terms computed
-    by hand from render_text's embeddings."""
+    """Two scenes of other colours and labels, two phrasings: the loss must equal the two terms computed by hand from
+    render_text's embeddings of each drawn scene's 16 instructions in each drawn phrasing (the draws replayed from
+    the same key)."""
     from envs import language as env_lang
     from envs.tasks import ALL_SPECS, TASK_NAMES
 
     vcfg = value_mod.ValueConfig(num_tokens=4, token_dim=8, text_dim=8, width=16, heads=2, num_queries=2,
                                  head_hidden=16, action_embed=4, ensemble_size=3)
     params = value_mod.init(jax.random.key(0), vcfg)
-    table = pipeline.phrasing_table(_embed)[..., :1, :]  # [4, C, C, 1, 8]: train phrasing 0 only
-    bc, wc = np.array([[5, 1, 2]]), np.array([[3, 0]])
-    y = np.zeros((1, 16), np.float32)
-    y[0, 7] = 1.0
-    z = jax.random.normal(jax.random.key(1), (1, 4, 8))
+    table = pipeline.phrasing_table(_embed)[..., :2, :]  # [4, C, C, 2, 8]: train phrasings 0 and 1
+    bc, wc = np.array([[5, 1, 2], [0, 4, 3]]), np.array([[3, 0], [1, 2]])
+    y = np.zeros((2, 16), np.float32)
+    y[0, 7], y[1, 12] = 1.0, 1.0
+    z = jax.random.normal(jax.random.key(1), (2, 4, 8))
     syn = {"z": z, "spec": jnp.asarray(pipeline.text_specs(bc, wc)), "y": jnp.asarray(y)}
-    loss, m = pipeline.synth_value_loss(params, vcfg, syn, jnp.asarray(table), jax.random.key(2), 3)
-    texts = []
-    for task, a, b in ALL_SPECS:  # the 16 scene instructions of these colours, as the envs phrase them
-        name = TASK_NAMES[task]
-        ca = 0 if name == "drawer" else int(bc[0, a])
-        cb = int(wc[0, b]) if name == "place" else int(bc[0, b]) if name == "stack" else 0
-        texts.append(env_lang.render_text(name, ca, cb, phrasing=0))
-    c = jnp.asarray(_embed(texts))  # [16, 8]
-    zz = jnp.repeat(z, 3, 0)  # the 3 draws of the one scene
-    want_bce = value_mod.bce_loss(params, vcfg, {"z": jnp.repeat(zz, 16, 0), "c": jnp.tile(c, (3, 1)),
-                                                 "y": jnp.tile(jnp.asarray(y[0]), 3)})
-    want_lw = value_mod.v_listwise_loss(params, vcfg, {"z": zz, "c": jnp.broadcast_to(c, (3, 16, 8)),
-                                                       "y": jnp.asarray(np.repeat(y, 3, 0))})
+    n, key = 6, jax.random.key(2)
+    loss, m = pipeline.synth_value_loss(params, vcfg, syn, jnp.asarray(table), key, n)
+    k_i, k_p = jax.random.split(key)  # the draws synth_value_loss makes
+    idx = np.asarray(jax.random.randint(k_i, (n,), 0, 2))
+    ph = np.asarray(jax.random.randint(k_p, (n, 16), 0, 2))
+    assert len(set(idx.tolist())) == 2 and len(set(ph.ravel().tolist())) == 2  # both scenes, both phrasings drawn
+    c = np.zeros((n, 16, 8), np.float32)
+    for r in range(n):
+        e = idx[r]
+        for j, (task, a, b) in enumerate(ALL_SPECS):  # the scene's instruction j, as the envs phrase it
+            name = TASK_NAMES[task]
+            ca = 0 if name == "drawer" else int(bc[e, a])
+            cb = int(wc[e, b]) if name == "place" else int(bc[e, b]) if name == "stack" else 0
+            c[r, j] = _embed([env_lang.render_text(name, ca, cb, phrasing=int(ph[r, j]))])[0]
+    zz, yy = z[idx], jnp.asarray(y[idx])
+    want_bce = value_mod.bce_loss(params, vcfg, {"z": jnp.repeat(zz, 16, 0), "c": jnp.asarray(c.reshape(-1, 8)),
+                                                 "y": yy.reshape(-1)})
+    want_lw = value_mod.v_listwise_loss(params, vcfg, {"z": zz, "c": jnp.asarray(c), "y": yy})
     np.testing.assert_allclose(float(m["synth_bce"]), float(want_bce), rtol=1e-5)
     np.testing.assert_allclose(float(m["synth_listwise"]), float(want_lw), rtol=1e-5)
     np.testing.assert_allclose(float(loss), float(want_bce + want_lw), rtol=1e-5)
-    g = jax.grad(lambda p: pipeline.synth_value_loss(p, vcfg, syn, jnp.asarray(table), jax.random.key(2), 3)[0])(
-        params)
+    g = jax.grad(lambda p: pipeline.synth_value_loss(p, vcfg, syn, jnp.asarray(table), key, n)[0])(params)
     assert float(sum(jnp.abs(x).sum() for x in jax.tree_util.tree_leaves(g))) > 0
+
+
+def test_a_paused_value_stage_resumes_only_with_its_scenes(tmp_path):
+    state = tmp_path / "value" / pipeline.TRAIN_STATE
+    info = {"sha256": "a" * 64}
+    pipeline._check_synth_resume(state, tmp_path, info, 1.0)  # fresh: recorded
+    assert json.loads((state / pipeline.SYNTH_SOURCE).read_text()) == {"sha256": "a" * 64, "weight": 1.0}
+    from jvf import checkpoint
+
+    vcfg = value_mod.ValueConfig(num_tokens=4, token_dim=8, text_dim=8)
+    checkpoint.save(str(state), 5, {"w": np.zeros(2, np.float32)}, vcfg)  # as a pause leaves it
+    pipeline._check_synth_resume(state, tmp_path, info, 1.0)  # the same scenes and weight: fine
+    for other, w in ((None, 0.0), ({"sha256": "b" * 64}, 1.0), (info, 2.0)):
+        with pytest.raises(pipeline.PipelineError, match="paused value stage"):
+            pipeline._check_synth_resume(state, tmp_path, other, w)
 
 
 def test_value_stage_trains_on_synthetic_scenes_and_records_them(tiny_run, tmp_path):
@@ -114,13 +139,14 @@ def test_value_stage_trains_on_synthetic_scenes_and_records_them(tiny_run, tmp_p
     assert rec["scenes"] == 40 and rec["sha256"] == synth.file_digest(str(scenes)) and rec["meta"]["env"] == "drawer"
     log = json.loads((dst / "value" / "train_log.json").read_text())
     row = log[-1] if isinstance(log, list) else log
-    assert "synth_bce" in json.dumps(row) and np.isfinite(man["stages"]["value"]["metrics"]["loss"])
-    params, vcfg = pipeline.load_stage(dst, "value", cfg.value)
-    assert vcfg == cfg.value
-    # the session run's value stage had the same data, frozen stages and key but no scenes: other weights
+    assert "synth_bce" in json.dumps(row)
+    met = man["stages"]["value"]["metrics"]
+    assert np.isfinite(met["loss"]) and 0 < met["synth_bce"] < 10 and met["synth_listwise"] > 0
+    # the loss the stage minimised is the data's bce_rank plus the scenes' term, at weight 1
+    np.testing.assert_allclose(met["loss"], met["bce"] + cfg.rank_weight * met["v_rank"] + met["synth_bce"]
+                               + met["synth_listwise"], rtol=1e-5)
+    assert not (dst / "value" / pipeline.TRAIN_STATE).exists()  # cleared with the finished stage
     assert "synth" not in pipeline._read_manifest(out)["stages"]["value"]
-    p0, _ = pipeline.load_stage(out, "value", cfg.value)
-    assert any(not np.allclose(a, b) for a, b in zip(jax.tree_util.tree_leaves(p0), jax.tree_util.tree_leaves(params)))
 
 
 def test_synthetic_scenes_that_do_not_fit_are_refused_before_training(tiny_run, tmp_path):
@@ -129,6 +155,7 @@ def test_synthetic_scenes_that_do_not_fit_are_refused_before_training(tiny_run, 
     cases = [(fake_scenes(tmp_path / "px.npz", hw=8), cfg_s, "image_size"),
              (fake_scenes(tmp_path / "env.npz", env="pick"), cfg_s, "'env'"),
              (fake_scenes(tmp_path / "cam.npz", camera="near"), cfg_s, "camera"),
+             (fake_scenes(tmp_path / "split.npz", split="heldout_color"), cfg_s, "split"),
              (fake_scenes(tmp_path / "ok.npz"), cfg, "synth-weight"),  # given, but the config would not read them
              (None, cfg_s, "--synth FILE"),
              (fake_scenes(tmp_path / "td.npz"), pipeline.dataclasses.replace(cfg_s, value_objective="td"), "BCE")]
@@ -145,6 +172,7 @@ def test_synthetic_scenes_that_do_not_fit_are_refused_before_training(tiny_run, 
     assert pipeline.main(argv + ["--synth", str(cut)]) == 2  # corrupt: a clear error, exit 2, nothing written
     assert pipeline.main(argv + ["--synth", str(tmp_path / "ok.npz"), "--synth-weight", "0"]) == 2
     assert pipeline.main(argv + ["--synth-batch", "4"]) == 2  # needs --synth
+    assert pipeline.main(argv + ["--synth-weight", "1"]) == 2  # so does the weight
     assert not (dst / pipeline.MANIFEST).exists() and not (dst / "value").exists()
 
 
