@@ -162,9 +162,7 @@ def ridge_r2_cv(x_tr, y_tr: dict, groups, x_te, y_te: dict, lams=RIDGE_LAMBDAS, 
 # Metrics
 # --------------------------------------------------------------------------------------------------------------------
 def _encode_all(enc_params, ecfg, frames: np.ndarray, chunk: int = 512) -> np.ndarray:
-    f = jax.jit(lambda p, x: pipeline.encode_frames(p, ecfg, x))
-    return np.concatenate([np.asarray(f(enc_params, jnp.asarray(frames[i:i + chunk])))
-                           for i in range(0, len(frames), chunk)])
+    return pipeline.encode_in_chunks(enc_params, ecfg, np.asarray(frames), chunk)
 
 
 def world_model_metrics(wm_params, wcfg, enc_params, ecfg, held: dict, *, horizons=(1, 5, 10), windows: int = 256,

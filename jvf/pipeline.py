@@ -811,23 +811,28 @@ def _check_synth_resume(state_dir: Path, out: Path, synth_info: dict | None, wei
     checkpoint.atomic_write(str(rec), json.dumps(now).encode())
 
 
-def synth_device(scenes: dict, enc_params, ecfg: enc.EncoderConfig, chunk: int = 256) -> dict:
-    """Scenes of ``load_synth`` -> device arrays for ``synth_value_loss``: {"z" [S, N, D] f32 (the frozen encoder's
-    latents, encoded once, ``chunk`` frames per call of one compiled program), "spec" [S, 16, 3] i32 (each scene
-    instruction's (task, colour a, colour b), ``text_specs``), "y" [S, 16] f32 (its success there)}."""
-    frames = np.asarray(scenes["image"])
-    S = len(frames)
-    chunk = min(chunk, S)
+def encode_in_chunks(enc_params, ecfg: enc.EncoderConfig, frames: np.ndarray, chunk: int = 512) -> np.ndarray:
+    """frames [n, h, w, 3] u8 (host) -> z [n, N, D] (host) with the frozen encoder, ``chunk`` frames per call of one
+    compiled program (the last chunk is padded with its own first frame, so no second shape compiles)."""
+    chunk = min(chunk, len(frames))
     f = jax.jit(encode_frames, static_argnums=1)
     parts = []
-    for i in range(0, S, chunk):
+    for i in range(0, len(frames), chunk):
         x = frames[i:i + chunk]
         pad = chunk - len(x)
-        if pad:  # one program: pad the last chunk with its own first frames
+        if pad:
             x = np.concatenate([x, x[:1].repeat(pad, 0)])
         parts.append(np.asarray(f(enc_params, ecfg, jnp.asarray(x)))[:chunk - pad])
+    return np.concatenate(parts)
+
+
+def synth_device(scenes: dict, enc_params, ecfg: enc.EncoderConfig) -> dict:
+    """Scenes of ``load_synth`` -> device arrays for ``synth_value_loss``: {"z" [S, N, D] f32 (the frozen encoder's
+    latents, encoded once, ``encode_in_chunks``), "spec" [S, 16, 3] i32 (each scene instruction's (task, colour a,
+    colour b), ``text_specs``), "y" [S, 16] f32 (its success there)}."""
+    z = encode_in_chunks(enc_params, ecfg, np.asarray(scenes["image"]))
     spec = text_specs(np.asarray(scenes["block_color"]), np.asarray(scenes["bowl_color"]))
-    return {"z": jnp.asarray(np.concatenate(parts), jnp.float32), "spec": jnp.asarray(spec),
+    return {"z": jnp.asarray(z, jnp.float32), "spec": jnp.asarray(spec),
             "y": jnp.asarray(np.asarray(scenes["success"]), jnp.float32)}
 
 
