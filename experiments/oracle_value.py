@@ -222,13 +222,9 @@ def train_value(z_tr, y_tr, cols_tr, vecs, tx: Texts, *, steps: int, batch: int,
 
     def loss_fn(params, b, key):  # b: z [B, N, D], ti [B, 16] text rows, y [B, 16]
         c = table[b["ti"]]  # [B, 16, text_dim]
-        B = b["z"].shape[0]
-        flat = {"z": jnp.repeat(b["z"], NUM_INSTRUCTIONS, 0), "c": c.reshape(B * NUM_INSTRUCTIONS, -1),
-                "y": b["y"].reshape(-1)}
-        bce = value_mod.bce_loss(params, vcfg, flat)
+        bce, lw = value_mod.instruction_grid_losses(params, vcfg, {"z": b["z"], "c": c, "y": b["y"]})
         total, m = bce, {"bce": bce}
         if listwise > 0:
-            lw = value_mod.v_listwise_loss(params, vcfg, {"z": b["z"], "c": c, "y": b["y"]})
             total, m = total + listwise * lw, dict(m, listwise=lw)
         return total, m
 

@@ -847,10 +847,7 @@ def synth_value_loss(params, vcfg: value_mod.ValueConfig, synth: dict, table: Ar
     ph = jax.random.randint(k_p, spec.shape[:2], 0, table.shape[3])  # [n, 16]
     c = table[spec[..., 0], spec[..., 1], spec[..., 2], ph]  # [n, 16, 384]
     z, y = synth["z"][idx], synth["y"][idx]  # [n, N, D], [n, 16]
-    J = y.shape[1]
-    bce = value_mod.bce_loss(params, vcfg, {"z": jnp.repeat(z, J, 0), "c": c.reshape(n * J, -1),
-                                            "y": y.reshape(-1)})
-    lw = value_mod.v_listwise_loss(params, vcfg, {"z": z, "c": c, "y": y})
+    bce, lw = value_mod.instruction_grid_losses(params, vcfg, {"z": z, "c": c, "y": y})
     return bce + lw, {"synth_bce": bce, "synth_listwise": lw}
 
 

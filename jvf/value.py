@@ -422,6 +422,23 @@ def v_rank_loss(params: Params, cfg: ValueConfig, batch: dict) -> Array:
     return _member_mean(-jax.nn.log_sigmoid(diff), batch.get("mask"))
 
 
+def instruction_logits(params: Params, cfg: ValueConfig, z: Array, cs: Array) -> Array:
+    """V logits of each state under each of its J instructions: z [B, N, D], cs [B, J, text_dim] -> [E, B, J].
+
+    The state's tokens enter once per state (their projection is shared by its J instructions), so this is cheaper
+    than scoring B * J repeated (z, c) pairs."""
+    return _batched(lambda z, cs: jax.vmap(lambda c: value(params, cfg, z, c), out_axes=1)(cs), 0, 0)(z, cs)
+
+
+def _listwise_from_logits(logits: Array, y: Array, mask: Array | None) -> Array:
+    """logits [E, B, J], y [B, J] -> the listwise loss of ``v_listwise_loss`` (rows without a success skipped)."""
+    pos = jnp.asarray(y) > 0.5  # [B, J]
+    per = jax.nn.logsumexp(logits, -1) - jax.nn.logsumexp(jnp.where(pos[None], logits, -jnp.inf), -1)  # [E, B]
+    has = jnp.broadcast_to(pos.any(-1)[None], per.shape)
+    mask = has if mask is None else jnp.asarray(mask) * has
+    return _member_mean(jnp.where(has, per, 0.0), mask)
+
+
 def v_listwise_loss(params: Params, cfg: ValueConfig, batch: dict) -> Array:
     """Listwise instruction preference in a state: the instructions that succeed there beat all the scene's others
     at once, -log sum_{j: y_j} softmax_j V(z, c_j), the softmax taken over the J instructions (with one success per
@@ -430,13 +447,20 @@ def v_listwise_loss(params: Params, cfg: ValueConfig, batch: dict) -> Array:
     batch: z [B, N, D], c [B, J, text_dim], y [B, J] in {0, 1} (rows without a success are skipped), optional
     mask [E, B]. Returns the scalar mean over members of each member's (masked) batch mean.
     """
-    logits = _batched(lambda z, cs: jax.vmap(lambda c: value(params, cfg, z, c), out_axes=1)(cs), 0, 0)(
-        batch["z"], batch["c"])  # [E, B, J]
-    pos = jnp.asarray(batch["y"]) > 0.5  # [B, J]
-    per = jax.nn.logsumexp(logits, -1) - jax.nn.logsumexp(jnp.where(pos[None], logits, -jnp.inf), -1)  # [E, B]
-    has = jnp.broadcast_to(pos.any(-1)[None], per.shape)
-    mask = has if batch.get("mask") is None else jnp.asarray(batch["mask"]) * has
-    return _member_mean(jnp.where(has, per, 0.0), mask)
+    logits = instruction_logits(params, cfg, batch["z"], batch["c"])  # [E, B, J]
+    return _listwise_from_logits(logits, batch["y"], batch.get("mask"))
+
+
+def instruction_grid_losses(params: Params, cfg: ValueConfig, batch: dict) -> tuple[Array, Array]:
+    """Success BCE on every (state, instruction) pair and the listwise loss, from ONE pass of the logits.
+
+    batch: z [B, N, D], c [B, J, text_dim], y [B, J] in {0, 1}. Returns (bce, listwise), equal to
+    ``bce_loss`` on the B * J flattened pairs and ``v_listwise_loss`` on the batch (up to float summation order).
+    """
+    logits = instruction_logits(params, cfg, batch["z"], batch["c"])  # [E, B, J]
+    y = jnp.broadcast_to(jnp.asarray(batch["y"], logits.dtype)[None], logits.shape)
+    bce = jnp.mean(optax.sigmoid_binary_cross_entropy(logits, y))
+    return bce, _listwise_from_logits(logits, batch["y"], None)
 
 
 def rank_loss(params: Params, cfg: ValueConfig, batch: dict) -> Array:

@@ -313,16 +313,17 @@ LW_C = np.stack([X["c"], np.roll(X["c"], 1, 0), np.roll(X["c"], 2, 0)], 1)  # [B
 def listwise_j(p, mask):
     b = {"z": X["z"], "c": LW_C, "y": LW_Y}
     logits = jax.vmap(lambda z, cs: jax.vmap(lambda c: V.value(p, CFG, z, c))(cs))(X["z"], LW_C)  # [B, 3, E]
-    return V.v_listwise_loss(p, CFG, b), V.v_listwise_loss(p, CFG, dict(b, mask=mask)), logits
+    return (V.v_listwise_loss(p, CFG, b), V.v_listwise_loss(p, CFG, dict(b, mask=mask)), logits,
+            V.instruction_grid_losses(p, CFG, b))
 
 
 def test_listwise_loss_hand_computed(params, const_params):
     # Constant V: the softmax over 3 instructions is uniform, so a row with k successes costs log(3 / k).
     mask = np.array([[1, 1, 0, 0], [0, 0, 1, 1], [1, 1, 1, 2]], np.float32)  # member 1: rows 2 (skipped) and 3
-    lw, _, _ = listwise_j(const_params, mask)
+    lw, _, _, _ = listwise_j(const_params, mask)
     np.testing.assert_allclose(lw, (2 * math.log(3.0) + math.log(1.5)) / 3, rtol=1e-6)
     # Real heads: -log sum_{j in succ} softmax_j V, per member over the rows with a success, then the member mean.
-    lw, lw_masked, logits = listwise_j(params, mask)
+    lw, lw_masked, logits, (grid_bce, grid_lw) = listwise_j(params, mask)
     lg = np.moveaxis(np.asarray(logits, np.float64), -1, 0)  # [E, B, 3]
     assert np.ptp(lg, -1).max() > 1e-3  # the instructions score differently, so the softmax is not trivial
     lse = lambda a: np.log(np.exp(a).sum(-1))  # noqa: E731
@@ -334,6 +335,10 @@ def test_listwise_loss_hand_computed(params, const_params):
     expected = np.mean([(m[e] * np.where(rows, per[e], 0)).sum() / m[e].sum() for e in range(E)])
     assert abs(expected - lw) > 1e-3  # the mask matters here
     np.testing.assert_allclose(lw_masked, expected, rtol=1e-5)
+    # One pass of the logits for both losses: the listwise loss above, and BCE over all B x 3 (state, text) pairs.
+    np.testing.assert_allclose(grid_lw, per[:, rows].mean(), rtol=1e-5)
+    bce = np.maximum(lg, 0) - lg * LW_Y[None] + np.log1p(np.exp(-np.abs(lg)))  # [E, B, 3]
+    np.testing.assert_allclose(grid_bce, bce.mean(), rtol=1e-5)
 
 
 def test_rank_loss_needs_pairs(params):
