@@ -204,9 +204,13 @@ def embedder_for(pooling: str, text_table: str | None):
 
 
 def train_value(z_tr, y_tr, cols_tr, vecs, tx: Texts, *, steps: int, batch: int, listwise: float, seed: int,
-                width: int = 64, log=print, tag: str = "oracle_value"):
+                width: int = 64, log=print, tag: str = "oracle_value", on_step=None, report_at=()):
     """Train one value ensemble on (z_tr [n, N, D], all 16 instructions of each state phrased with random train
-    phrasings, labels y_tr [n, 16]). -> (params, vcfg)."""
+    phrasings, labels y_tr [n, 16]). -> (params, vcfg).
+
+    ``on_step(step, params, vcfg, loss)`` is called after each step listed in ``report_at`` (1-based): a learning
+    curve within one run (the learning-rate schedule is the whole run's, so step k of a long run is not a run of k
+    steps). The params are valid during the call only: the next train step donates their buffers."""
     import jax
     import jax.numpy as jnp
 
@@ -240,6 +244,8 @@ def train_value(z_tr, y_tr, cols_tr, vecs, tx: Texts, *, steps: int, batch: int,
         state, met = step(state, b)
         if i == 0 or (i + 1) % max(steps // 5, 1) == 0:
             log(f"[{tag}]   step {i + 1}/{steps} loss {float(met['loss']):.4f} ({time.time() - t0:.0f} s)")
+        if on_step is not None and i + 1 in report_at:
+            on_step(i + 1, state.params, vcfg, float(met["loss"]))
     return state.params, vcfg
 
 

@@ -50,7 +50,7 @@ def pixel_tokens(frames: np.ndarray, patch: int = 16) -> np.ndarray:
 
 def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, seed: int, cache_dir=None,
           encoder_config: str | None = None, encoder_steps: int | None = None, encoder_width: int | None = None,
-          log=print) -> dict:
+          value_width: int = 64, eval_steps: tuple[int, ...] = (), log=print) -> dict:
     """Ridge probes (jvf.evaluate.ridge_r2_cv, lambda by 4-fold CV over scenes) of ee xyz, each block's xyz by colour
     and each bowl's xy by colour, on the trained encoder, a random-init one and pooled raw pixels. With
     ``encoder_config`` the trained encoder is a fresh one of that config (``fresh_encoder``: self-supervised on the
@@ -228,7 +228,7 @@ def real_success_states(eval_data: str) -> dict:
 def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | None, text_table: str | None,
           split: str, steps: int, batch: int, listwise: float, seed: int, tokens: str = "encoder", cache_dir=None,
           encoder_config: str | None = None, encoder_steps: int | None = None, encoder_width: int | None = None,
-          log=print) -> dict:
+          value_width: int = 64, eval_steps: tuple[int, ...] = (), log=print) -> dict:
     """Train the value (experiments.oracle_value.train_value) on the frozen encoder's latents of synthetic scenes;
     score it on fresh synthetic scenes and on the success states of the real episodes of eval_data, with held-out
     paraphrases. The checkpoint's own value stage is scored on the same real states and texts, as the reference.
@@ -236,7 +236,9 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
     ``encoder_config`` (a ``jvf.pipeline`` config name, e.g. ``small_p8``): instead of the checkpoint's encoder, train
     a fresh one of that config self-supervised (``pipeline.train_encoder``, its JEPA stage, ``encoder_steps`` steps
     or the config's) on the frames of the synthetic fitting scenes alone, then freeze it. With ``tokens="pixels"`` it
-    only sets the patch size. Neither the synthetic test scenes nor eval_data reach the encoder."""
+    only sets the patch size. Neither the synthetic test scenes nor eval_data reach the encoder.
+
+    ``eval_steps``: also score the value at these steps of its run (arm["curve"]); ``value_width``: its trunk width W."""
     from experiments import oracle_value as ov
     from jvf import evaluate, pipeline
     from jvf.language import embedder
@@ -271,7 +273,7 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
     ti_te = tx.index(cols_te, "heldout_paraphrase", np.random.default_rng(seed + 7))
     res = {"ckpt": ckpt, "env": env_name, "split": split, "camera": camera, "test_scenes": test_scenes,
            "eval_data": eval_data, "steps": steps, "batch": batch, "listwise_weight": listwise, "seed": seed,
-           "modes": list(MODES), "tokens": tokens, "token_shape": list(z_fit.shape[1:]),
+           "modes": list(MODES), "tokens": tokens, "token_shape": list(z_fit.shape[1:]), "value_width": value_width,
            "encoder": encoder_info or {"from": ckpt, "patch": ecfg.patch, "width": ecfg.dim}, "arms": {}}
 
     def score_real(params, vcfg) -> dict:
@@ -288,12 +290,31 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
             + ", ".join(f"{k} {v['own_ranks_first']:.3f}" for k, v in res["checkpoint_value_on_real"]["tasks"].items()))
     for n in scenes:
         log(f"[synth] value on {n} synthetic scenes: compiling and training ({steps} steps)")
+
+        def scored(params, vcfg) -> dict:
+            a = {"synthetic_test": ov.instruction_metrics(ov.score_all(params, vcfg, z_te, ti_te, tx.vecs),
+                                                          test["success"], test["own"], ti_te, tx,
+                                                          "heldout_paraphrase")}
+            if real is not None:
+                a["real"] = score_real(params, vcfg)
+            return a
+
+        curve = []
+
+        def on_step(k, params, vcfg, loss):
+            a = scored(params, vcfg)
+            curve.append({"step": k, "batch_loss": loss, **a})
+            log(f"[synth]   step {k}: synthetic own first " + ", ".join(
+                f"{t} {v['own_ranks_first']:.3f}" for t, v in a["synthetic_test"]["tasks"].items())
+                + ("" if real is None else f"; real pick {a['real']['tasks']['pick']['own_ranks_first']:.3f}"
+                   if "pick" in a["real"]["tasks"] else ""))
+
         params, vcfg = ov.train_value(z_fit[:n], fit["success"][:n], cols_fit[:n], tx.vecs, tx, steps=steps,
-                                      batch=batch, listwise=listwise, seed=seed, log=log, tag="synth")
-        arm = {"synthetic_test": ov.instruction_metrics(ov.score_all(params, vcfg, z_te, ti_te, tx.vecs),
-                                                        test["success"], test["own"], ti_te, tx, "heldout_paraphrase")}
-        if real is not None:
-            arm["real"] = score_real(params, vcfg)
+                                      batch=batch, listwise=listwise, seed=seed, width=value_width, log=log,
+                                      tag="synth", on_step=on_step, report_at=tuple(k for k in eval_steps if k < steps))
+        arm = scored(params, vcfg)
+        if curve:
+            arm["curve"] = curve
         res["arms"][str(n)] = arm
         log(f"[synth] {n} scenes: synthetic own first " + ", ".join(
             f"{k} {v['own_ranks_first']:.3f}" for k, v in arm["synthetic_test"]["tasks"].items())
@@ -336,9 +357,16 @@ def value_markdown(res: dict) -> str:
     if "checkpoint_value_on_real" in res:
         row("the checkpoint's value stage (real expert data)", "real", res["checkpoint_value_on_real"])
     for n, arm in res["arms"].items():
-        row(f"{n} synthetic scenes", "synthetic", arm["synthetic_test"])
+        for c in arm.get("curve", []):
+            row(f"{n} synthetic scenes, at step {c['step']} (batch loss {c['batch_loss']:.3f})", "synthetic",
+                c["synthetic_test"])
+            if "real" in c:
+                row(f"{n} synthetic scenes, at step {c['step']}", "real", c["real"])
+        row(f"{n} synthetic scenes" + (f", at step {res['steps']}" if arm.get("curve") else ""), "synthetic",
+            arm["synthetic_test"])
         if "real" in arm:
-            row(f"{n} synthetic scenes", "real", arm["real"])
+            row(f"{n} synthetic scenes" + (f", at step {res['steps']}" if arm.get("curve") else ""), "real",
+                arm["real"])
     return "\n".join(lines) + "\n"
 
 
@@ -365,6 +393,9 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--listwise", type=float, default=1.0)
+    ap.add_argument("--value-width", type=int, default=64, help="value: trunk width W of the value ensemble")
+    ap.add_argument("--eval-steps", default="",
+                    help="value: comma-separated steps at which to score the value too (a learning curve in one run)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tokens", choices=("encoder", "pixels"), default="encoder",
                     help="value: what the value reads, the checkpoint's frozen encoder latents or raw pixel patches")
@@ -384,6 +415,16 @@ def main(argv=None) -> int:
         ap.error("--encoder-width needs --encoder-config (it sets the width of a fresh encoder)")
     if args.test_scenes < 16 or args.steps < 1 or args.batch < 1:
         ap.error("--test-scenes must be >= 16, --steps and --batch >= 1")
+    if args.value_width < 4 or args.value_width % 4:
+        ap.error(f"--value-width must be a positive multiple of 4 (the pooling's heads), got {args.value_width}")
+    try:
+        eval_steps = tuple(sorted({int(x) for x in args.eval_steps.split(",") if x.strip()}))
+    except ValueError:
+        ap.error(f"--eval-steps must be comma-separated integers, got {args.eval_steps!r}")
+    if eval_steps and (eval_steps[0] < 1 or eval_steps[-1] >= args.steps):
+        ap.error(f"--eval-steps must lie in [1, --steps) (the last step is always scored), got {args.eval_steps!r}")
+    if eval_steps and args.what != "value":
+        ap.error("--eval-steps is for value")
     import jvf
     from experiments.common import provenance, write_json_and_markdown
     from jvf import pipeline
@@ -402,7 +443,8 @@ def main(argv=None) -> int:
                     eval_data=args.eval_data, text_table=args.text_table, split=args.split, steps=args.steps,
                     batch=args.batch, listwise=args.listwise, seed=args.seed, tokens=args.tokens,
                     cache_dir=args.cache_dir, encoder_config=args.encoder_config,
-                    encoder_steps=args.encoder_steps, encoder_width=args.encoder_width)
+                    encoder_steps=args.encoder_steps, encoder_width=args.encoder_width,
+                    value_width=args.value_width, eval_steps=eval_steps)
         md = value_markdown
     res = {"provenance": dict(provenance(), command=command), **res}
     write_json_and_markdown(args.out, res, md(res))

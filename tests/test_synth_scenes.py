@@ -98,6 +98,10 @@ def test_bad_arguments_exit_non_zero(tmp_path):
         ss.main(["probe", "--ckpt", str(tmp_path), "--out", str(tmp_path / "x.json")])  # no encoder stage
     with pytest.raises(SystemExit):
         ss._ints("64,abc", "--fit-scenes")
+    for bad in (["--eval-steps", "10,x"], ["--eval-steps", "3000"], ["--eval-steps", "0"], ["--value-width", "30"]):
+        with pytest.raises(SystemExit) as e:
+            ss.main(["value", "--ckpt", str(tmp_path), "--steps", "3000", "--out", str(tmp_path / "x.json"), *bad])
+        assert e.value.code == 2
     assert not (tmp_path / "x.json").exists()
 
 
