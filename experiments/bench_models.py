@@ -185,9 +185,37 @@ def bench_plan(cfg, models_params, *, Ks=(16, 64, 256), iters=5, on_result=None)
     return out
 
 
+def bench_value_grid(cfg, *, B: int = 64, J: int = 16, iters: int = 10) -> dict:
+    """The value's loss over B states x J instructions (success BCE on every pair plus the listwise loss), its
+    gradient timed and its FLOPs counted two ways: B * J repeated (state, text) pairs for the BCE plus a separate
+    listwise pass (how the losses were first written), and ``value.instruction_grid_losses`` (one pass of logits)."""
+    vcfg = cfg.value
+    params = value_mod.init(jax.random.key(0), vcfg)
+    rng = np.random.default_rng(0)
+    z = jnp.asarray(rng.standard_normal((B, vcfg.num_tokens, vcfg.token_dim)), jnp.float32)  # [B, N, D]
+    c = jnp.asarray(rng.standard_normal((B, J, vcfg.text_dim)), jnp.float32)  # [B, J, text_dim]
+    y = jnp.asarray(rng.integers(0, 2, (B, J)), jnp.float32)  # [B, J]
+    batch = {"z": z, "c": c, "y": y}
+
+    def separate(p):
+        flat = {"z": jnp.repeat(z, J, 0), "c": c.reshape(B * J, -1), "y": y.reshape(-1)}
+        return value_mod.bce_loss(p, vcfg, flat) + value_mod.v_listwise_loss(p, vcfg, batch)
+
+    def shared(p):
+        bce, lw = value_mod.instruction_grid_losses(p, vcfg, batch)
+        return bce + lw
+
+    out = {"states": B, "instructions": J, "value_width": vcfg.width, "tokens": [vcfg.num_tokens, vcfg.token_dim]}
+    for name, f in (("separate", separate), ("shared", shared)):
+        g = jax.jit(jax.value_and_grad(f))
+        dt, comp = _time(g, params, iters=iters)
+        out[name] = {"ms": 1e3 * dt, "compile_s": comp, "flops": _flops(g, params), "loss": float(g(params)[0])}
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.bench_models", description=__doc__.split("\n")[0])
-    ap.add_argument("--what", default="wm,prior,plan", help="any of wm, wm_scale, prior, plan")
+    ap.add_argument("--what", default="wm,prior,plan", help="any of wm, wm_scale, prior, plan, value_grid")
     ap.add_argument("--config", default="default")
     ap.add_argument("--ckpt", default=None)
     ap.add_argument("--Ks", default="16,64,256")
@@ -196,10 +224,13 @@ def main(argv=None) -> int:
     ap.add_argument("--scale-batch", type=int, default=256, help="wm_scale: windows per train step")
     ap.add_argument("--out", default=None, help="default: experiments/results/bench_models_<backend>.json")
     args = ap.parse_args(argv)
+    what = args.what.split(",")
+    unknown = sorted(set(what) - {"wm", "wm_scale", "prior", "plan", "value_grid"})
+    if unknown:
+        ap.error(f"unknown --what {', '.join(unknown)}; choose from wm, wm_scale, prior, plan, value_grid")
     cfg = pipeline.get_config(args.config)
     params = _models(cfg, args.ckpt)
     res: dict = {"provenance": provenance(), "config": args.config, "ckpt": args.ckpt}
-    what = args.what.split(",")
     out = args.out or f"experiments/results/bench_models_{jax.default_backend()}.json"
     if "wm" in what:
         print("[jvf] bench: world model (training step, rollout)", flush=True)
@@ -214,6 +245,10 @@ def main(argv=None) -> int:
     if "prior" in what:
         print("[jvf] bench: flow prior sampling", flush=True)
         res["prior"] = bench_prior(cfg, params["prior"], iters=args.iters)
+        write_json(out, res)
+    if "value_grid" in what:
+        print("[jvf] bench: value loss over states x instructions (separate vs shared logits)", flush=True)
+        res["value_grid"] = bench_value_grid(cfg, iters=args.iters)
         write_json(out, res)
     if "plan" in what:
         print("[jvf] bench: planners (per-step latency)", flush=True)
