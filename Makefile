@@ -10,7 +10,7 @@ CONFIG  ?= default
 export JAX_COMPILATION_CACHE_DIR ?= $(HOME)/.cache/jvf/jax
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install test demo bench bench-env bench-data bench-wm bench-prior bench-plan data expert-eval env-grid clean \
+.PHONY: install test demo bench bench-env bench-data bench-wm bench-prior bench-plan bench-value data expert-eval env-grid clean \
 	synth-scenes train-world-model train-prior train-value train-all eval-offline eval-closed-loop text-table soak
 
 $(STAMP): pyproject.toml
@@ -30,7 +30,7 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(PYTHON) -m jvf.plan --env drawer
 
-bench: bench-env bench-data bench-wm bench-prior bench-plan
+bench: bench-env bench-data bench-wm bench-prior bench-plan bench-value
 
 DATA_DIR ?= data/$(ENV)
 CKPT_DIR ?= checkpoints/$(ENV)
@@ -78,6 +78,9 @@ bench-wm: $(STAMP)
 
 bench-prior: $(STAMP)
 	$(PYTHON) -m experiments.bench_models --what prior --out experiments/results/bench_prior_$$($(PYTHON) -c 'import jax; print(jax.default_backend())').json
+
+bench-value: $(STAMP)
+	$(PYTHON) -m experiments.bench_models --what value_grid --config small --out experiments/results/bench_value_grid_$$($(PYTHON) -c 'import jax; print(jax.default_backend())').json
 
 bench-plan: $(STAMP)
 	$(PYTHON) -m experiments.bench_models --what plan --out experiments/results/bench_plan_$$($(PYTHON) -c 'import jax; print(jax.default_backend())').json
