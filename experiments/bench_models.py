@@ -2,6 +2,7 @@
 prior sampling latency, and per-step planning latency of every planner.
 
     python -m experiments.bench_models --what wm,prior,plan [--ckpt checkpoints/drawer] [--out FILE]
+    python -m experiments.bench_models --what value_grid --config small    # the value's states x instructions loss
 
 Timings are medians of ``--iters`` calls after one warm-up call (compilation excluded and reported separately),
 with ``block_until_ready``. FLOPs come from XLA's cost analysis of the compiled program (the work XLA will actually
@@ -187,29 +188,34 @@ def bench_plan(cfg, models_params, *, Ks=(16, 64, 256), iters=5, on_result=None)
 
 def bench_value_grid(cfg, *, B: int = 64, J: int = 16, iters: int = 10) -> dict:
     """The value's loss over B states x J instructions (success BCE on every pair plus the listwise loss), its
-    gradient timed and its FLOPs counted two ways: B * J repeated (state, text) pairs for the BCE plus a separate
-    listwise pass (how the losses were first written), and ``value.instruction_grid_losses`` (one pass of logits)."""
+    gradient timed and its FLOPs counted: ``separate`` is the BCE on B * J repeated (state, text) pairs plus a
+    listwise pass (how the losses were first written), ``bce_repeated`` that BCE alone, ``shared`` both losses from
+    ``value.instruction_grid_losses`` (one pass of logits). Fresh-init value of ``cfg.value`` (timing does not depend
+    on the weights); the batch is an argument of the jitted gradient, not a constant of it."""
     vcfg = cfg.value
     params = value_mod.init(jax.random.key(0), vcfg)
     rng = np.random.default_rng(0)
-    z = jnp.asarray(rng.standard_normal((B, vcfg.num_tokens, vcfg.token_dim)), jnp.float32)  # [B, N, D]
-    c = jnp.asarray(rng.standard_normal((B, J, vcfg.text_dim)), jnp.float32)  # [B, J, text_dim]
-    y = jnp.asarray(rng.integers(0, 2, (B, J)), jnp.float32)  # [B, J]
-    batch = {"z": z, "c": c, "y": y}
+    batch = {"z": jnp.asarray(rng.standard_normal((B, vcfg.num_tokens, vcfg.token_dim)), jnp.float32),  # [B, N, D]
+             "c": jnp.asarray(rng.standard_normal((B, J, vcfg.text_dim)), jnp.float32),  # [B, J, text_dim]
+             "y": jnp.asarray(rng.integers(0, 2, (B, J)), jnp.float32)}  # [B, J]
 
-    def separate(p):
-        flat = {"z": jnp.repeat(z, J, 0), "c": c.reshape(B * J, -1), "y": y.reshape(-1)}
-        return value_mod.bce_loss(p, vcfg, flat) + value_mod.v_listwise_loss(p, vcfg, batch)
+    def bce_repeated(p, b):
+        flat = {"z": jnp.repeat(b["z"], J, 0), "c": b["c"].reshape(B * J, -1), "y": b["y"].reshape(-1)}
+        return value_mod.bce_loss(p, vcfg, flat)
 
-    def shared(p):
-        bce, lw = value_mod.instruction_grid_losses(p, vcfg, batch)
+    def separate(p, b):
+        return bce_repeated(p, b) + value_mod.v_listwise_loss(p, vcfg, b)
+
+    def shared(p, b):
+        bce, lw = value_mod.instruction_grid_losses(p, vcfg, b)
         return bce + lw
 
     out = {"states": B, "instructions": J, "value_width": vcfg.width, "tokens": [vcfg.num_tokens, vcfg.token_dim]}
-    for name, f in (("separate", separate), ("shared", shared)):
+    for name, f in (("separate", separate), ("bce_repeated", bce_repeated), ("shared", shared)):
         g = jax.jit(jax.value_and_grad(f))
-        dt, comp = _time(g, params, iters=iters)
-        out[name] = {"ms": 1e3 * dt, "compile_s": comp, "flops": _flops(g, params), "loss": float(g(params)[0])}
+        dt, comp = _time(g, params, batch, iters=iters)
+        out[name] = {"ms": 1e3 * dt, "compile_s": comp, "flops": _flops(g, params, batch),
+                     "loss": float(g(params, batch)[0])}
     return out
 
 
@@ -217,7 +223,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.bench_models", description=__doc__.split("\n")[0])
     ap.add_argument("--what", default="wm,prior,plan", help="any of wm, wm_scale, prior, plan, value_grid")
     ap.add_argument("--config", default="default")
-    ap.add_argument("--ckpt", default=None)
+    ap.add_argument("--ckpt", default=None, help="trained models to time (value_grid ignores it: fresh init)")
     ap.add_argument("--Ks", default="16,64,256")
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--scale-widths", default="192,512,1024", help="wm_scale: predictor widths to time")
@@ -229,7 +235,7 @@ def main(argv=None) -> int:
     if unknown:
         ap.error(f"unknown --what {', '.join(unknown)}; choose from wm, wm_scale, prior, plan, value_grid")
     cfg = pipeline.get_config(args.config)
-    params = _models(cfg, args.ckpt)
+    params = None if what == ["value_grid"] else _models(cfg, args.ckpt)
     res: dict = {"provenance": provenance(), "config": args.config, "ckpt": args.ckpt}
     out = args.out or f"experiments/results/bench_models_{jax.default_backend()}.json"
     if "wm" in what:

@@ -208,7 +208,8 @@ def train_value(z_tr, y_tr, cols_tr, vecs, tx: Texts, *, steps: int, batch: int,
     """Train one value ensemble on (z_tr [n, N, D], all 16 instructions of each state phrased with random train
     phrasings, labels y_tr [n, 16]). -> (params, vcfg).
 
-    ``on_step(step, params, vcfg, loss)`` is called after each step listed in ``report_at`` (1-based): a learning
+    ``on_step(step, params, vcfg, loss)`` is called after each step listed in ``report_at`` (1-based), with the
+    params after that step's update and ``loss`` the batch loss that step computed (before its update): a learning
     curve within one run (the learning-rate schedule is the whole run's, so step k of a long run is not a run of k
     steps). The params are valid during the call only: the next train step donates their buffers."""
     import jax

@@ -50,7 +50,7 @@ def pixel_tokens(frames: np.ndarray, patch: int = 16) -> np.ndarray:
 
 def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, seed: int, cache_dir=None,
           encoder_config: str | None = None, encoder_steps: int | None = None, encoder_width: int | None = None,
-          value_width: int = 64, eval_steps: tuple[int, ...] = (), log=print) -> dict:
+          log=print) -> dict:
     """Ridge probes (jvf.evaluate.ridge_r2_cv, lambda by 4-fold CV over scenes) of ee xyz, each block's xyz by colour
     and each bowl's xy by colour, on the trained encoder, a random-init one and pooled raw pixels. With
     ``encoder_config`` the trained encoder is a fresh one of that config (``fresh_encoder``: self-supervised on the
@@ -299,9 +299,12 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
                 a["real"] = score_real(params, vcfg)
             return a
 
-        curve = []
+        curve, last = [], {}
 
         def on_step(k, params, vcfg, loss):
+            if k == steps:  # the last step: only its batch loss (the final params are scored below)
+                last["batch_loss"] = loss
+                return
             a = scored(params, vcfg)
             curve.append({"step": k, "batch_loss": loss, **a})
             log(f"[synth]   step {k}: synthetic own first " + ", ".join(
@@ -311,8 +314,9 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
 
         params, vcfg = ov.train_value(z_fit[:n], fit["success"][:n], cols_fit[:n], tx.vecs, tx, steps=steps,
                                       batch=batch, listwise=listwise, seed=seed, width=value_width, log=log,
-                                      tag="synth", on_step=on_step, report_at=tuple(k for k in eval_steps if k < steps))
-        arm = scored(params, vcfg)
+                                      tag="synth", on_step=on_step,
+                                      report_at=tuple(k for k in eval_steps if k < steps) + (steps,))
+        arm = dict(scored(params, vcfg), **last)
         if curve:
             arm["curve"] = curve
         res["arms"][str(n)] = arm
@@ -341,7 +345,8 @@ def value_markdown(res: dict) -> str:
     lines = markdown_head("The value trained on rendered synthetic scenes", res) + [
         _features_text(res) + f" (camera {res['camera']}; tokens "
         f"{res.get('token_shape')}); value ensemble trained on N synthetic scenes "
-        f"(modes {', '.join(res['modes'])}), {res['steps']} steps of {res['batch']} scenes x 16 instructions, listwise "
+        f"(modes {', '.join(res['modes'])}; trunk width {res.get('value_width', 64)}), {res['steps']} steps of "
+        f"{res['batch']} scenes x 16 instructions, listwise "
         f"weight {res['listwise_weight']}, seed {res['seed']}. Scored with held-out paraphrases on "
         f"{res['test_scenes']} fresh synthetic scenes and on every success state of the episodes' own instruction in "
         f"`{res['eval_data']}` (real expert episodes no stage saw).", "",
@@ -362,7 +367,8 @@ def value_markdown(res: dict) -> str:
                 c["synthetic_test"])
             if "real" in c:
                 row(f"{n} synthetic scenes, at step {c['step']}", "real", c["real"])
-        row(f"{n} synthetic scenes" + (f", at step {res['steps']}" if arm.get("curve") else ""), "synthetic",
+        end = "" if "batch_loss" not in arm else f" (batch loss {arm['batch_loss']:.3f})"
+        row(f"{n} synthetic scenes" + (f", at step {res['steps']}" if arm.get("curve") else "") + end, "synthetic",
             arm["synthetic_test"])
         if "real" in arm:
             row(f"{n} synthetic scenes" + (f", at step {res['steps']}" if arm.get("curve") else ""), "real",
@@ -421,10 +427,12 @@ def main(argv=None) -> int:
         eval_steps = tuple(sorted({int(x) for x in args.eval_steps.split(",") if x.strip()}))
     except ValueError:
         ap.error(f"--eval-steps must be comma-separated integers, got {args.eval_steps!r}")
-    if eval_steps and (eval_steps[0] < 1 or eval_steps[-1] >= args.steps):
-        ap.error(f"--eval-steps must lie in [1, --steps) (the last step is always scored), got {args.eval_steps!r}")
     if eval_steps and args.what != "value":
         ap.error("--eval-steps is for value")
+    if args.value_width != 64 and args.what != "value":
+        ap.error("--value-width is for value")
+    if eval_steps and (eval_steps[0] < 1 or eval_steps[-1] >= args.steps):
+        ap.error(f"--eval-steps must lie in [1, --steps) (the last step is always scored), got {args.eval_steps!r}")
     import jvf
     from experiments.common import provenance, write_json_and_markdown
     from jvf import pipeline

@@ -839,8 +839,8 @@ def synth_device(scenes: dict, enc_params, ecfg: enc.EncoderConfig) -> dict:
 def synth_value_loss(params, vcfg: value_mod.ValueConfig, synth: dict, table: Array, key: Array, n: int):
     """n synthetic scenes drawn uniformly, each scored under all 16 of its scene instructions, every text in a random
     train phrasing of ``table`` (``phrasing_table``, [4, C, C, P, 384]): success BCE on every (scene, instruction)
-    plus the listwise instruction loss on the scenes where one succeeds (``value_mod.v_listwise_loss``; rest and
-    near-miss scenes have none). -> (bce + listwise, metrics)."""
+    plus the listwise instruction loss on the scenes where one succeeds (rest and near-miss scenes have none), both
+    from one pass of the logits (``value_mod.instruction_grid_losses``). -> (bce + listwise, metrics)."""
     k_i, k_p = jax.random.split(key)
     idx = jax.random.randint(k_i, (n,), 0, synth["z"].shape[0])  # [n]
     spec = synth["spec"][idx]  # [n, 16, 3]

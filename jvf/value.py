@@ -454,13 +454,18 @@ def v_listwise_loss(params: Params, cfg: ValueConfig, batch: dict) -> Array:
 def instruction_grid_losses(params: Params, cfg: ValueConfig, batch: dict) -> tuple[Array, Array]:
     """Success BCE on every (state, instruction) pair and the listwise loss, from ONE pass of the logits.
 
-    batch: z [B, N, D], c [B, J, text_dim], y [B, J] in {0, 1}. Returns (bce, listwise), equal to
-    ``bce_loss`` on the B * J flattened pairs and ``v_listwise_loss`` on the batch (up to float summation order).
+    batch: z [B, N, D], c [B, J, text_dim], y [B, J] in {0, 1}, optional mask [E, B] (per-member state weights, as
+    in ``v_listwise_loss``; every instruction of a state takes its state's weight). Returns (bce, listwise), equal to
+    ``bce_loss`` on the B * J flattened pairs (state-major) and ``v_listwise_loss`` on the batch (up to float
+    summation order).
     """
     logits = instruction_logits(params, cfg, batch["z"], batch["c"])  # [E, B, J]
+    E, B, J = logits.shape
     y = jnp.broadcast_to(jnp.asarray(batch["y"], logits.dtype)[None], logits.shape)
-    bce = jnp.mean(optax.sigmoid_binary_cross_entropy(logits, y))
-    return bce, _listwise_from_logits(logits, batch["y"], None)
+    mask = batch.get("mask")
+    flat_mask = None if mask is None else jnp.repeat(jnp.asarray(mask), J, axis=1)  # [E, B * J]
+    bce = _member_mean(optax.sigmoid_binary_cross_entropy(logits, y).reshape(E, B * J), flat_mask)
+    return bce, _listwise_from_logits(logits, batch["y"], mask)
 
 
 def rank_loss(params: Params, cfg: ValueConfig, batch: dict) -> Array:

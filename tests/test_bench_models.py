@@ -14,7 +14,8 @@ def test_value_grid_forms_agree_and_the_shared_one_does_less_work(tmp_path):
     assert bench_models.main(["--what", "value_grid", "--config", "tiny", "--iters", "1", "--out", str(out)]) == 0
     r = json.loads(out.read_text())["value_grid"]
     np.testing.assert_allclose(r["shared"]["loss"], r["separate"]["loss"], rtol=1e-5)
-    assert r["shared"]["flops"] < r["separate"]["flops"]  # the states' tokens are projected once, not J times
+    # both losses from one pass cost less than the repeated-pairs BCE alone: the states' tokens enter once, not J times
+    assert r["shared"]["flops"] < r["bce_repeated"]["flops"] < r["separate"]["flops"]
     assert r["shared"]["ms"] > 0 and r["instructions"] == 16
 
 

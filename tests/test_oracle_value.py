@@ -84,7 +84,7 @@ def test_train_value_reports_the_listed_steps_of_its_run(states):
     seen = []  # the params are copied out: the train step donates them on the next step
     params, vcfg = ov.train_value(ov.tokens(st), y, ov.instruction_colors(st), ov.spec_vectors(tx), tx, steps=6,
                                   batch=8, listwise=1.0, seed=0, width=16, log=lambda *_: None,
-                                  on_step=lambda k, p, c, loss: seen.append((k, jax.tree.map(np.asarray, p), c, loss)), report_at=(2, 4))
+                                  on_step=lambda k, p, c, loss: seen.append((k, jax.tree.map(np.array, p), c, loss)), report_at=(2, 4))
     assert [k for k, *_ in seen] == [2, 4] and all(c == vcfg and np.isfinite(loss) for _, _, c, loss in seen)
     # the params handed over are those of that step (they go on changing), not the final ones
     diff = lambda a, b: max(float(abs(x - y).max()) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))  # noqa: E731

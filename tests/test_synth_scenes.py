@@ -91,17 +91,21 @@ def test_probe_helpers_key_positions_by_colour():
     assert ss._pooled_pixels(np.full((3, 16, 16, 3), 255, np.uint8)).shape == (3, 4 * 4 * 3)
 
 
-def test_bad_arguments_exit_non_zero(tmp_path):
+def test_bad_arguments_exit_non_zero(tmp_path, capsys):
     with pytest.raises(SystemExit):
         ss.main(["probe", "--ckpt", str(tmp_path), "--out", str(tmp_path / "x.txt")])
     with pytest.raises(SystemExit):
         ss.main(["probe", "--ckpt", str(tmp_path), "--out", str(tmp_path / "x.json")])  # no encoder stage
     with pytest.raises(SystemExit):
         ss._ints("64,abc", "--fit-scenes")
-    for bad in (["--eval-steps", "10,x"], ["--eval-steps", "3000"], ["--eval-steps", "0"], ["--value-width", "30"]):
+    capsys.readouterr()
+    for what, bad in (("value", ["--eval-steps", "10,x"]), ("value", ["--eval-steps", "3000"]),
+                      ("value", ["--eval-steps", "0"]), ("value", ["--value-width", "30"]),
+                      ("probe", ["--eval-steps", "5"]), ("probe", ["--value-width", "128"])):
         with pytest.raises(SystemExit) as e:
-            ss.main(["value", "--ckpt", str(tmp_path), "--steps", "3000", "--out", str(tmp_path / "x.json"), *bad])
-        assert e.value.code == 2
+            ss.main([what, "--ckpt", str(tmp_path), "--steps", "3000", "--out", str(tmp_path / "x.json"), *bad])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and bad[0] in err and "no encoder stage" not in err  # refused for this flag
     assert not (tmp_path / "x.json").exists()
 
 

@@ -313,17 +313,18 @@ LW_C = np.stack([X["c"], np.roll(X["c"], 1, 0), np.roll(X["c"], 2, 0)], 1)  # [B
 def listwise_j(p, mask):
     b = {"z": X["z"], "c": LW_C, "y": LW_Y}
     logits = jax.vmap(lambda z, cs: jax.vmap(lambda c: V.value(p, CFG, z, c))(cs))(X["z"], LW_C)  # [B, 3, E]
+    grid_grad = jax.grad(lambda q: sum(V.instruction_grid_losses(q, CFG, b)))(p)  # row 2 has no success
     return (V.v_listwise_loss(p, CFG, b), V.v_listwise_loss(p, CFG, dict(b, mask=mask)), logits,
-            V.instruction_grid_losses(p, CFG, b))
+            V.instruction_grid_losses(p, CFG, b), V.instruction_grid_losses(p, CFG, dict(b, mask=mask)), grid_grad)
 
 
 def test_listwise_loss_hand_computed(params, const_params):
     # Constant V: the softmax over 3 instructions is uniform, so a row with k successes costs log(3 / k).
     mask = np.array([[1, 1, 0, 0], [0, 0, 1, 1], [1, 1, 1, 2]], np.float32)  # member 1: rows 2 (skipped) and 3
-    lw, _, _, _ = listwise_j(const_params, mask)
+    lw, *_ = listwise_j(const_params, mask)
     np.testing.assert_allclose(lw, (2 * math.log(3.0) + math.log(1.5)) / 3, rtol=1e-6)
     # Real heads: -log sum_{j in succ} softmax_j V, per member over the rows with a success, then the member mean.
-    lw, lw_masked, logits, (grid_bce, grid_lw) = listwise_j(params, mask)
+    lw, lw_masked, logits, (grid_bce, grid_lw), (gm_bce, gm_lw), grid_grad = listwise_j(params, mask)
     lg = np.moveaxis(np.asarray(logits, np.float64), -1, 0)  # [E, B, 3]
     assert np.ptp(lg, -1).max() > 1e-3  # the instructions score differently, so the softmax is not trivial
     lse = lambda a: np.log(np.exp(a).sum(-1))  # noqa: E731
@@ -339,6 +340,13 @@ def test_listwise_loss_hand_computed(params, const_params):
     np.testing.assert_allclose(grid_lw, per[:, rows].mean(), rtol=1e-5)
     bce = np.maximum(lg, 0) - lg * LW_Y[None] + np.log1p(np.exp(-np.abs(lg)))  # [E, B, 3]
     np.testing.assert_allclose(grid_bce, bce.mean(), rtol=1e-5)
+    # With a per-member state mask: every instruction of a state takes its state's weight; listwise as masked above.
+    np.testing.assert_allclose(gm_lw, expected, rtol=1e-5)
+    gm = np.mean([(mask[e][:, None] * bce[e]).sum() / (3 * mask[e].sum()) for e in range(E)])
+    assert abs(gm - bce.mean()) > 1e-4  # the mask matters here too
+    np.testing.assert_allclose(gm_bce, gm, rtol=1e-5)
+    leaves = jax.tree_util.tree_leaves(grid_grad)  # finite through the row without a success, and not all zero
+    assert all(np.isfinite(np.asarray(g)).all() for g in leaves) and max(float(np.abs(g).max()) for g in leaves) > 0
 
 
 def test_rank_loss_needs_pairs(params):
