@@ -811,11 +811,14 @@ def _check_synth_resume(state_dir: Path, out: Path, synth_info: dict | None, wei
     checkpoint.atomic_write(str(rec), json.dumps(now).encode())
 
 
+_encode_frames_jit = jax.jit(encode_frames, static_argnums=1)  # one wrapper: its compile cache serves every call
+
+
 def encode_in_chunks(enc_params, ecfg: enc.EncoderConfig, frames: np.ndarray, chunk: int = 512) -> np.ndarray:
     """frames [n, h, w, 3] u8 (host) -> z [n, N, D] (host) with the frozen encoder, ``chunk`` frames per call of one
     compiled program (the last chunk is padded with its own first frame, so no second shape compiles)."""
     chunk = min(chunk, len(frames))
-    f = jax.jit(encode_frames, static_argnums=1)
+    f = _encode_frames_jit
     parts = []
     for i in range(0, len(frames), chunk):
         x = frames[i:i + chunk]
