@@ -48,9 +48,27 @@ def pixel_tokens(frames: np.ndarray, patch: int = 16) -> np.ndarray:
     return 2.0 * patches(frames, patch) - 1.0
 
 
+def scene_camera(manifest: dict, camera: str | None, own_encoder: bool) -> str:
+    """The camera the synthetic (and real) frames are rendered with: ``camera``, else the checkpoint's trained camera.
+    Another camera than the checkpoint's is refused unless the tokens do not come from the checkpoint's encoder
+    (``own_encoder`` False: a fresh encoder, or raw pixel patches), since that encoder never saw such frames."""
+    from envs.scene import CAMERAS
+    from jvf import pipeline
+
+    trained = pipeline.trained_camera(manifest) or "front"
+    if camera is None:
+        return trained
+    if camera not in CAMERAS:
+        raise ValueError(f"unknown camera {camera!r}; cameras: {', '.join(CAMERAS)}")
+    if camera != trained and own_encoder:
+        raise ValueError(f"camera {camera!r} differs from the checkpoint's ({trained!r}), whose encoder never saw it: "
+                         "pass --encoder-config (a fresh encoder) or --tokens pixels")
+    return camera
+
+
 def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, seed: int, cache_dir=None,
           encoder_config: str | None = None, encoder_steps: int | None = None, encoder_width: int | None = None,
-          log=print) -> dict:
+          camera: str | None = None, log=print) -> dict:
     """Ridge probes (jvf.evaluate.ridge_r2_cv, lambda by 4-fold CV over scenes) of ee xyz, each block's xyz by colour
     and each bowl's xy by colour, on the trained encoder, a random-init one and pooled raw pixels. With
     ``encoder_config`` the trained encoder is a fresh one of that config (``fresh_encoder``: self-supervised on the
@@ -62,7 +80,7 @@ def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, see
     from jvf import evaluate, pipeline
 
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
-    camera = pipeline.trained_camera(pipeline._read_manifest(pipeline.Path(ckpt))) or "front"
+    camera = scene_camera(pipeline._read_manifest(pipeline.Path(ckpt)), camera, encoder_config is None)
     env_name = pipeline._read_manifest(pipeline.Path(ckpt)).get("env", "pick")
     n_fit = max(fit_scenes)
     fit = generate(env_name, split, n_fit, seed, image_size=ecfg.image_size, camera=camera,
@@ -196,6 +214,13 @@ def fresh_encoder(config: str, frames: np.ndarray, *, image_size: int, steps: in
     return params, cfg.encoder, info
 
 
+def data_camera(eval_data: str) -> str:
+    """The camera a jvf dataset was rendered with (its manifest's config; "front" where it names none)."""
+    from jvf import data as data_mod
+
+    return str(data_mod.Dataset(eval_data).config.get("camera", "front"))
+
+
 def real_success_states(eval_data: str) -> dict:
     """Every state t <= valid of every episode of a jvf dataset where the episode's own instruction succeeds ->
     {"frames" [M, H, W, 3] u8, "success" [M, 16], "own" [M], "block_color" [M, 3], "bowl_color" [M, 2],
@@ -228,7 +253,7 @@ def real_success_states(eval_data: str) -> dict:
 def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | None, text_table: str | None,
           split: str, steps: int, batch: int, listwise: float, seed: int, tokens: str = "encoder", cache_dir=None,
           encoder_config: str | None = None, encoder_steps: int | None = None, encoder_width: int | None = None,
-          value_width: int = 64, eval_steps: tuple[int, ...] = (), log=print) -> dict:
+          value_width: int = 64, eval_steps: tuple[int, ...] = (), camera: str | None = None, log=print) -> dict:
     """Train the value (experiments.oracle_value.train_value) on the frozen encoder's latents of synthetic scenes;
     score it on fresh synthetic scenes and on the success states of the real episodes of eval_data, with held-out
     paraphrases. The checkpoint's own value stage is scored on the same real states and texts, as the reference.
@@ -238,14 +263,16 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
     or the config's) on the frames of the synthetic fitting scenes alone, then freeze it. With ``tokens="pixels"`` it
     only sets the patch size. Neither the synthetic test scenes nor eval_data reach the encoder.
 
-    ``eval_steps``: also score the value at these steps of its run (arm["curve"]); ``value_width``: its trunk width W."""
+    ``eval_steps``: also score the value at these steps of its run (arm["curve"]); ``value_width``: its trunk width W.
+    ``camera`` (``scene_camera``): render the scenes with another camera than the checkpoint's; eval_data must have
+    been rendered with the same one."""
     from experiments import oracle_value as ov
     from jvf import evaluate, pipeline
     from jvf.language import embedder
 
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
     man = pipeline._read_manifest(pipeline.Path(ckpt))
-    camera = pipeline.trained_camera(man) or "front"
+    camera = scene_camera(man, camera, tokens == "encoder" and encoder_config is None)
     env_name = man.get("env", "pick")
     tx = ov.Texts(embedder(text_table))
     log(f"[synth] {len(tx.texts)} instruction texts embedded")
@@ -266,6 +293,10 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
     cols_fit, cols_te = (ov.instruction_colors(d) for d in (fit, test))
     real = None
     if eval_data:
+        real_camera = data_camera(eval_data)
+        if real_camera != camera:
+            raise ValueError(f"--eval-data {eval_data!r} was rendered with camera {real_camera!r}, the scenes with "
+                             f"{camera!r}")
         real = real_success_states(eval_data)
         real["z"] = featurize(real["frames"])
         real["cols"] = ov.instruction_colors(real)
@@ -413,6 +444,9 @@ def main(argv=None) -> int:
     ap.add_argument("--encoder-width", type=int, default=None,
                     help="token width of the --encoder-config encoder (its default); the JEPA predictor keeps its own")
     ap.add_argument("--cache-dir", default=None, help="keep the generated scenes here (probe and value share them)")
+    ap.add_argument("--camera", default=None,
+                    help="render the scenes (and expect --eval-data) with this camera of envs.scene.CAMERAS instead of "
+                         "the checkpoint's; needs --encoder-config or --tokens pixels")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     if not args.out.endswith(".json"):
@@ -440,11 +474,26 @@ def main(argv=None) -> int:
     jvf.enable_compilation_cache()
     if not pipeline.stage_done(pipeline.Path(args.ckpt), "encoder"):
         ap.error(f"--ckpt {args.ckpt!r} has no encoder stage")
+    try:  # the camera and the eval data's camera are checked before any scene is rendered
+        camera = scene_camera(pipeline._read_manifest(pipeline.Path(args.ckpt)), args.camera,
+                              args.encoder_config is None and (args.what == "probe" or args.tokens == "encoder"))
+    except ValueError as e:
+        ap.error(str(e))
+    if args.what == "value" and args.eval_data:
+        from jvf.data import DataError
+
+        try:
+            real_camera = data_camera(args.eval_data)
+        except DataError as e:
+            ap.error(f"--eval-data: {e}")
+        if real_camera != camera:
+            ap.error(f"--eval-data {args.eval_data!r} was rendered with camera {real_camera!r}, the scenes would be "
+                     f"with {camera!r} (--camera)")
     command = "python -m experiments.synth_scenes " + " ".join(sys.argv[1:] if argv is None else argv)
     if args.what == "probe":
         res = probe(args.ckpt, fit_scenes=_ints(args.fit_scenes, "--fit-scenes"), test_scenes=args.test_scenes,
                     split=args.split, seed=args.seed, cache_dir=args.cache_dir, encoder_config=args.encoder_config,
-                    encoder_steps=args.encoder_steps, encoder_width=args.encoder_width)
+                    encoder_steps=args.encoder_steps, encoder_width=args.encoder_width, camera=args.camera)
         md = probe_markdown
     else:
         res = value(args.ckpt, scenes=_ints(args.scenes, "--scenes"), test_scenes=args.test_scenes,
@@ -452,7 +501,7 @@ def main(argv=None) -> int:
                     batch=args.batch, listwise=args.listwise, seed=args.seed, tokens=args.tokens,
                     cache_dir=args.cache_dir, encoder_config=args.encoder_config,
                     encoder_steps=args.encoder_steps, encoder_width=args.encoder_width,
-                    value_width=args.value_width, eval_steps=eval_steps)
+                    value_width=args.value_width, eval_steps=eval_steps, camera=args.camera)
         md = value_markdown
     res = {"provenance": dict(provenance(), command=command), **res}
     write_json_and_markdown(args.out, res, md(res))

@@ -109,6 +109,32 @@ def test_bad_arguments_exit_non_zero(tmp_path, capsys):
     assert not (tmp_path / "x.json").exists()
 
 
+def test_another_camera_needs_an_encoder_that_saw_it_and_matching_eval_data(tmp_path, capsys):
+    from synth_data import synthetic
+
+    trained_near = {"data_config": {"camera": "near"}}
+    assert ss.scene_camera({}, None, True) == "front"  # no stage trained: the default camera
+    assert ss.scene_camera(trained_near, None, True) == "near"  # the checkpoint's camera
+    assert ss.scene_camera(trained_near, "front", False) == "front"  # a fresh encoder may see any camera
+    with pytest.raises(ValueError, match="never saw it"):
+        ss.scene_camera(trained_near, "front", True)
+    with pytest.raises(ValueError, match="unknown camera 'top'"):
+        ss.scene_camera({}, "top", False)
+    ds = synthetic(tmp_path / "d", T=10, E=3, shards=1, hw=8)  # its manifest names no camera: front
+    assert ss.data_camera(str(ds)) == "front"
+    out = tmp_path / "c.json"
+    for extra, want in ((["--camera", "near"], "never saw it"),
+                        (["--camera", "near", "--encoder-config", "small", "--eval-data", str(ds)], "camera 'front'"),
+                        (["--camera", "near", "--tokens", "pixels", "--eval-data", str(tmp_path / "none")],
+                         "not a jvf dataset"),
+                        (["--camera", "top", "--encoder-config", "small"], "unknown camera")):
+        with pytest.raises(SystemExit) as e:
+            ss.main(["value", "--ckpt", "checkpoints/pick", "--out", str(out), *extra])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and want in err, err
+    assert not out.exists()
+
+
 def test_pixel_tokens_are_the_raw_patches_in_row_major_order():
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, size=(2, 32, 32, 3), dtype=np.uint8)
