@@ -107,7 +107,9 @@ def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, see
         for c, (present, xyz) in evaluate.positions_by_color(d["bowl_pos"], d["bowl_color"]).items():
             t[f"bowl_{COLOR_NAMES[c]}"] = (present, xyz[:, :2])
         targets.setdefault("fit", t) if d is fit else targets.setdefault("test", t)
-    res = {"ckpt": ckpt, "env": env_name, "split": split, "camera": camera, "image_size": ecfg.image_size,
+    res = {"ckpt": ckpt, "env": env_name, "split": split, "camera": camera,
+           "checkpoint_camera": pipeline.trained_camera(pipeline._read_manifest(pipeline.Path(ckpt))) or "front",
+           "image_size": ecfg.image_size,
            "test_scenes": test_scenes, "seed": seed,
            "encoder": encoder_info or {"from": ckpt, "patch": ecfg.patch, "width": ecfg.dim}, "features": {}}
     for fname, (x_fit, x_te) in feats.items():
@@ -141,12 +143,18 @@ def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, see
     return res
 
 
+def _camera_text(res: dict) -> str:
+    """"camera near", plus the checkpoint's own camera where --camera chose another."""
+    own = res.get("checkpoint_camera", res["camera"])
+    return f"camera {res['camera']}" + ("" if own == res["camera"] else f" (--camera; the checkpoint's frames: {own})")
+
+
 def probe_markdown(res: dict) -> str:
     from experiments.common import markdown_head
 
     ns = list(next(iter(res["features"].values()))["by_fit_scenes"])
     lines = markdown_head("Linear probes on rendered synthetic scenes", res) + [
-        f"Checkpoint `{res['ckpt']}` ({res['env']}, camera {res['camera']}, {res['image_size']} px"
+        f"Checkpoint `{res['ckpt']}` ({res['env']}, {_camera_text(res)}, {res['image_size']} px"
         + ("" if "fresh" not in str((res.get("encoder") or {}).get("from", "")) else
            f"; its encoder replaced by a {res['encoder']['from']} one, trained on the synthetic fitting frames")
         + "). Ridge, lambda by "
@@ -302,7 +310,8 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
         real["cols"] = ov.instruction_colors(real)
         real["ti"] = tx.index(real["cols"], "heldout_paraphrase", np.random.default_rng(seed + 11))
     ti_te = tx.index(cols_te, "heldout_paraphrase", np.random.default_rng(seed + 7))
-    res = {"ckpt": ckpt, "env": env_name, "split": split, "camera": camera, "test_scenes": test_scenes,
+    res = {"ckpt": ckpt, "env": env_name, "split": split, "camera": camera,
+           "checkpoint_camera": pipeline.trained_camera(man) or "front", "test_scenes": test_scenes,
            "eval_data": eval_data, "steps": steps, "batch": batch, "listwise_weight": listwise, "seed": seed,
            "modes": list(MODES), "tokens": tokens, "token_shape": list(z_fit.shape[1:]), "value_width": value_width,
            "encoder": encoder_info or {"from": ckpt, "patch": ecfg.patch, "width": ecfg.dim}, "arms": {}}
@@ -374,7 +383,7 @@ def value_markdown(res: dict) -> str:
     from envs.tasks import TASK_NAMES
 
     lines = markdown_head("The value trained on rendered synthetic scenes", res) + [
-        _features_text(res) + f" (camera {res['camera']}; tokens "
+        _features_text(res) + f" ({_camera_text(res)}; tokens "
         f"{res.get('token_shape')}); value ensemble trained on N synthetic scenes "
         f"(modes {', '.join(res['modes'])}; trunk width {res.get('value_width', 64)}), {res['steps']} steps of "
         f"{res['batch']} scenes x 16 instructions, listwise "

@@ -466,6 +466,38 @@ def _program(env, steps: int, image_size: int, camera: str):
     return fn
 
 
+# A batch whose process gains under STALL_CPU_FRACTION of a core's CPU time for STALL_S seconds is declared hung.
+# jaxlib 0.10.2 (the registry's newest on Python 3.11) can deadlock on a 2-core CPU: its batched LAPACK kernels
+# (MJX's Cholesky factorisations, vmapped over the episodes) split the batch into tasks on the intra-op thread pool
+# and block a pool thread until they finish; when every pool thread blocks that way nothing is left to run the
+# tasks (seen under gdb: both pool threads in jax::ParallelBatchMap -> BlockingCounter::Wait, in
+# lapack_spotrf_ffi). A batch of one episode runs inline and does not hang.
+STALL_S = 180.0
+STALL_CPU_FRACTION = 0.02
+
+
+def await_ready(tree, what: str, *, stall_s: float = STALL_S, poll_s: float = 0.5, cpu_time=time.process_time):
+    """Block until every array of ``tree`` is computed, like ``jax.block_until_ready``, but raise DataError instead
+    of waiting forever when the process has used (almost) no CPU for ``stall_s`` seconds while it waits."""
+    import jax
+
+    leaves = [x for x in jax.tree_util.tree_leaves(tree) if hasattr(x, "is_ready")]
+    t_wall, t_cpu = time.monotonic(), cpu_time()
+    while not all(x.is_ready() for x in leaves):
+        time.sleep(poll_s)
+        now = time.monotonic()
+        if now - t_wall < stall_s:
+            continue
+        if cpu_time() - t_cpu < STALL_CPU_FRACTION * (now - t_wall):
+            raise DataError(
+                f"{what} made no progress for {now - t_wall:.0f} s (the process used {cpu_time() - t_cpu:.1f} s of "
+                "CPU): on a CPU this is the batched-LAPACK thread-pool deadlock of jaxlib 0.10.2. Completed shards "
+                "are kept. A batch of one episode does not hang: rerun with --batch 1 into a new --out, or with "
+                "--force to replace this dataset (README, 'A CPU hang in batched LAPACK').")
+        t_wall, t_cpu = now, cpu_time()  # it progressed: watch the next window
+    return tree
+
+
 def _simulate_shard(env, cfg: GenerateConfig, shard: int, on_batch=None) -> dict[str, np.ndarray]:
     """Run the episodes of shard ``shard`` in batches of ``cfg.batch`` -> numpy arrays (all FIELDS)."""
     import jax
@@ -482,7 +514,7 @@ def _simulate_shard(env, cfg: GenerateConfig, shard: int, on_batch=None) -> dict
 
     def collect(item):
         out, n = item
-        out = jax.device_get(out)
+        out = jax.device_get(await_ready(out, f"shard {shard}, a batch of {B} episodes"))
         parts.append({k: np.asarray(v)[:n] for k, v in out.items()})
         if on_batch is not None:
             on_batch(n)
@@ -941,7 +973,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--split", default="train")
     g.add_argument("--source", default="expert", choices=tuple(SOURCES))
     g.add_argument("--expert-noise", default="nominal", choices=NOISE)
-    g.add_argument("--batch", type=int, default=64)
+    g.add_argument("--batch", type=int, default=64,
+                   help="episodes per compiled call; 1 avoids jaxlib 0.10.2's batched-LAPACK hang on a CPU")
     g.add_argument("--steps", type=int, default=None, help="control steps per episode (default: the task's)")
     g.add_argument("--image-size", type=int, default=64)
     g.add_argument("--camera", default="front", help="scene camera (envs.scene.CAMERAS); checkpoints trained on the "

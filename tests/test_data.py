@@ -385,3 +385,24 @@ def test_dataset_errors(tmp_path):
     (tmp_path / "manifest.json").write_text(json.dumps({"format": "other"}))
     with pytest.raises(DataError, match="format"):
         Dataset(tmp_path)
+
+
+class _Pending:
+    """Stands in for a jax.Array still being computed: ready after ``polls`` calls of is_ready."""
+
+    def __init__(self, polls):
+        self.left = polls
+
+    def is_ready(self):
+        self.left -= 1
+        return self.left < 0
+
+
+def test_await_ready_raises_on_a_stall_and_waits_while_there_is_progress():
+    frozen = lambda: 5.0  # noqa: E731  no CPU used while waiting: the deadlock's signature
+    with pytest.raises(DataError, match=r"shard 0.*no progress.*--batch 1"):
+        data.await_ready([_Pending(10**9)], "shard 0", stall_s=0.02, poll_s=0.005, cpu_time=frozen)
+    clock = iter(np.arange(0.0, 1e6, 1.0))  # one CPU second per poll: busy, so never declared hung
+    tree = [_Pending(20)]
+    assert data.await_ready(tree, "busy", stall_s=0.01, poll_s=0.002, cpu_time=lambda: float(next(clock))) is tree
+    assert data.await_ready({"a": np.zeros(2)}, "numpy leaves are ready") is not None

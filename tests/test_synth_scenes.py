@@ -120,6 +120,9 @@ def test_another_camera_needs_an_encoder_that_saw_it_and_matching_eval_data(tmp_
         ss.scene_camera(trained_near, "front", True)
     with pytest.raises(ValueError, match="unknown camera 'top'"):
         ss.scene_camera({}, "top", False)
+    assert ss._camera_text({"camera": "near", "checkpoint_camera": "front"}) == \
+        "camera near (--camera; the checkpoint's frames: front)"
+    assert ss._camera_text({"camera": "front"}) == "camera front"  # tables written before the key existed
     ds = synthetic(tmp_path / "d", T=10, E=3, shards=1, hw=8)  # its manifest names no camera: front
     assert ss.data_camera(str(ds)) == "front"
     out = tmp_path / "c.json"
