@@ -23,3 +23,42 @@ def enable_compilation_cache(path: str | None = None) -> str:
     if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return path
+
+
+# A wait during which the process gains under STALL_CPU_FRACTION of a core's CPU time for STALL_S seconds is declared
+# hung. jaxlib 0.10.2 (the registry's newest on Python 3.11) can deadlock on a 2-core CPU: its batched LAPACK kernels
+# (MJX's Cholesky factorisations, vmapped over episodes) split the batch into tasks on the intra-op thread pool and
+# block a pool thread until they finish; when every pool thread blocks that way nothing is left to run the tasks
+# (seen under gdb: both pool threads in jax::ParallelBatchMap -> BlockingCounter::Wait, in lapack_spotrf_ffi). A batch
+# of one runs inline and does not hang.
+STALL_S = 180.0
+STALL_CPU_FRACTION = 0.02
+
+
+class StalledError(RuntimeError):
+    """A computation stopped making progress (no CPU used while its results were awaited)."""
+
+
+def await_ready(tree, what: str, *, hint: str = "", stall_s: float = STALL_S, poll_s: float = 0.5, cpu_time=None):
+    """Block until every array of ``tree`` is computed, like ``jax.block_until_ready``, but raise StalledError
+    (naming ``what`` and ``hint``) instead of waiting forever when the process has used (almost) no CPU for
+    ``stall_s`` seconds while it waits. -> tree."""
+    import time
+
+    import jax
+
+    cpu_time = cpu_time or time.process_time
+    leaves = [x for x in jax.tree_util.tree_leaves(tree) if hasattr(x, "is_ready")]
+    t_wall, t_cpu = time.monotonic(), cpu_time()
+    while not all(x.is_ready() for x in leaves):
+        time.sleep(poll_s)
+        now = time.monotonic()
+        if now - t_wall < stall_s:
+            continue
+        if cpu_time() - t_cpu < STALL_CPU_FRACTION * (now - t_wall):
+            raise StalledError(
+                f"{what} made no progress for {now - t_wall:.0f} s (the process used {cpu_time() - t_cpu:.1f} s of "
+                "CPU): on a CPU this is the batched-LAPACK thread-pool deadlock of jaxlib 0.10.2 (README, 'A CPU "
+                "hang in batched LAPACK'). " + hint)
+        t_wall, t_cpu = now, cpu_time()  # it progressed: watch the next window
+    return tree

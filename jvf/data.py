@@ -466,36 +466,16 @@ def _program(env, steps: int, image_size: int, camera: str):
     return fn
 
 
-# A batch whose process gains under STALL_CPU_FRACTION of a core's CPU time for STALL_S seconds is declared hung.
-# jaxlib 0.10.2 (the registry's newest on Python 3.11) can deadlock on a 2-core CPU: its batched LAPACK kernels
-# (MJX's Cholesky factorisations, vmapped over the episodes) split the batch into tasks on the intra-op thread pool
-# and block a pool thread until they finish; when every pool thread blocks that way nothing is left to run the
-# tasks (seen under gdb: both pool threads in jax::ParallelBatchMap -> BlockingCounter::Wait, in
-# lapack_spotrf_ffi). A batch of one episode runs inline and does not hang.
-STALL_S = 180.0
-STALL_CPU_FRACTION = 0.02
+def await_ready(tree, what: str, **kw):
+    """``jvf.await_ready`` for a generation batch: a stall (jaxlib 0.10.2's batched-LAPACK deadlock on a CPU) raises
+    DataError naming --batch 1 instead of hanging forever. -> tree."""
+    import jvf
 
-
-def await_ready(tree, what: str, *, stall_s: float = STALL_S, poll_s: float = 0.5, cpu_time=time.process_time):
-    """Block until every array of ``tree`` is computed, like ``jax.block_until_ready``, but raise DataError instead
-    of waiting forever when the process has used (almost) no CPU for ``stall_s`` seconds while it waits."""
-    import jax
-
-    leaves = [x for x in jax.tree_util.tree_leaves(tree) if hasattr(x, "is_ready")]
-    t_wall, t_cpu = time.monotonic(), cpu_time()
-    while not all(x.is_ready() for x in leaves):
-        time.sleep(poll_s)
-        now = time.monotonic()
-        if now - t_wall < stall_s:
-            continue
-        if cpu_time() - t_cpu < STALL_CPU_FRACTION * (now - t_wall):
-            raise DataError(
-                f"{what} made no progress for {now - t_wall:.0f} s (the process used {cpu_time() - t_cpu:.1f} s of "
-                "CPU): on a CPU this is the batched-LAPACK thread-pool deadlock of jaxlib 0.10.2. Completed shards "
-                "are kept. A batch of one episode does not hang: rerun with --batch 1 into a new --out, or with "
-                "--force to replace this dataset (README, 'A CPU hang in batched LAPACK').")
-        t_wall, t_cpu = now, cpu_time()  # it progressed: watch the next window
-    return tree
+    try:
+        return jvf.await_ready(tree, what, hint="Completed shards are kept. A batch of one episode does not hang: "
+                               "rerun with --batch 1 into a new --out, or with --force to replace this dataset.", **kw)
+    except jvf.StalledError as e:
+        raise DataError(str(e)) from None
 
 
 def _simulate_shard(env, cfg: GenerateConfig, shard: int, on_batch=None) -> dict[str, np.ndarray]:

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import jvf
 from jvf import encoder as enc
 from jvf import planners
 
@@ -239,7 +240,9 @@ class Runner:
             t0 = time.perf_counter()
             states, pstates, rec = self._step(self.agent.encoder, self.agent.models, states, pstates, c,
                                               jax.random.fold_in(k_plan, i))
-            rec = jax.device_get(rec)
+            rec = jax.device_get(jvf.await_ready(rec, f"re-plan {i} of {episodes} episode(s)",
+                                                 hint="A batch of one episode does not hang: run one episode per "
+                                                      "batch (experiments.closed_loop --batch 1)."))
             dt = time.perf_counter() - t0
             latencies.append(dt)
             records.append(rec)

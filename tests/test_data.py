@@ -400,7 +400,11 @@ class _Pending:
 
 def test_await_ready_raises_on_a_stall_and_waits_while_there_is_progress():
     frozen = lambda: 5.0  # noqa: E731  no CPU used while waiting: the deadlock's signature
-    with pytest.raises(DataError, match=r"shard 0.*no progress.*--batch 1"):
+    import jvf
+
+    with pytest.raises(jvf.StalledError, match=r"re-plan 0.*no progress.*LAPACK.*--batch 1"):
+        jvf.await_ready([_Pending(10**9)], "re-plan 0", hint="--batch 1", stall_s=0.02, poll_s=0.005, cpu_time=frozen)
+    with pytest.raises(DataError, match=r"shard 0.*no progress.*--batch 1"):  # jvf.data's own error, for its CLI
         data.await_ready([_Pending(10**9)], "shard 0", stall_s=0.02, poll_s=0.005, cpu_time=frozen)
     clock = iter(np.arange(0.0, 1e6, 1.0))  # one CPU second per poll: busy, so never declared hung
     tree = [_Pending(20)]
