@@ -7,6 +7,19 @@ proposes action chunks; model-predictive control executes the best chunk and re-
 
 __version__ = "0.1.0"
 
+import os as _os
+
+# jaxlib 0.10.2 (the registry's newest on Python 3.11) deadlocks on a 2-core CPU when two batched LAPACK calls (MJX's
+# Cholesky factorisations, vmapped over episodes) run at once: each blocks an intra-op pool thread until its batch's
+# tasks finish, and when every pool thread blocks that way nothing is left to run the tasks. XLA's
+# concurrency-optimised HLO scheduler is what puts independent factorisations side by side; with it off, the same
+# programs finish (README, "A CPU hang in batched LAPACK"). It is a CPU-only option, known to jaxlib 0.10.2 and 0.11.2;
+# XLA reads XLA_FLAGS once, when the first backend starts, so this runs at import, before any computation. A value the
+# user already gave for it is kept. envs/__init__.py sets the same flag (envs imports nothing from jvf).
+CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
+if CPU_SCHEDULER_FLAG not in _os.environ.get("XLA_FLAGS", ""):
+    _os.environ["XLA_FLAGS"] = f"{_os.environ.get('XLA_FLAGS', '')} {CPU_SCHEDULER_FLAG}=false".strip()
+
 
 def enable_compilation_cache(path: str | None = None) -> str:
     """Turn on JAX's persistent compilation cache for a CLI run -> the cache directory.
@@ -26,11 +39,9 @@ def enable_compilation_cache(path: str | None = None) -> str:
 
 
 # A wait during which the process gains under STALL_CPU_FRACTION of a core's CPU time for STALL_S seconds is declared
-# hung. jaxlib 0.10.2 (the registry's newest on Python 3.11) can deadlock on a 2-core CPU: its batched LAPACK kernels
-# (MJX's Cholesky factorisations, vmapped over episodes) split the batch into tasks on the intra-op thread pool and
-# block a pool thread until they finish; when every pool thread blocks that way nothing is left to run the tasks
-# (seen under gdb: both pool threads in jax::ParallelBatchMap -> BlockingCounter::Wait, in lapack_spotrf_ffi). A batch
-# of one runs inline and does not hang.
+# hung: the safety net for the batched-LAPACK deadlock above, should it appear with the scheduler flag overridden or
+# in a schedule the flag does not cover (seen under gdb: both pool threads in jax::ParallelBatchMap ->
+# BlockingCounter::Wait, in lapack_spotrf_ffi). A batch of one runs inline and does not hang.
 STALL_S = 180.0
 STALL_CPU_FRACTION = 0.02
 
@@ -59,6 +70,7 @@ def await_ready(tree, what: str, *, hint: str = "", stall_s: float = STALL_S, po
             raise StalledError(
                 f"{what} made no progress for {now - t_wall:.0f} s (the process used {cpu_time() - t_cpu:.1f} s of "
                 "CPU): on a CPU this is the batched-LAPACK thread-pool deadlock of jaxlib 0.10.2 (README, 'A CPU "
-                "hang in batched LAPACK'). " + hint)
+                f"hang in batched LAPACK'), which jvf avoids with {CPU_SCHEDULER_FLAG}=false (XLA_FLAGS now: "
+                f"{_os.environ.get('XLA_FLAGS', '')!r}). " + hint)
         t_wall, t_cpu = now, cpu_time()  # it progressed: watch the next window
     return tree
