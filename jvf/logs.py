@@ -440,19 +440,48 @@ def _png(image: Any, image_size: list[int] | None, where: str) -> bytes:
     return buf.getvalue()
 
 
-@functools.lru_cache(maxsize=1)
-def _mcap_version() -> str:
+@functools.lru_cache(maxsize=None)
+def _package_version(pkg: str) -> str:
+    """An installed distribution's version, "?" where it is not installed."""
     import importlib.metadata
 
     try:
-        return importlib.metadata.version("mcap")
+        return importlib.metadata.version(pkg)
     except importlib.metadata.PackageNotFoundError:  # pragma: no cover
         return "?"
 
 
+def _mcap_version() -> str:
+    return _package_version("mcap")
+
+
+@functools.lru_cache(maxsize=1)
+def host_cpu() -> dict:
+    """The host CPU: {"model": its model name, "isa": the widest x86 vector extension it has ("avx512f", "avx2",
+    ...; "" elsewhere)}. XLA compiles CPU programs for the host's ISA, so floating-point results (MJX physics, and the
+    scenes and encoders made from it) may differ between machines although code and seeds agree."""
+    import platform
+
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, val = line.partition(":")
+                if key.strip() == "model name" and val.strip():
+                    model = val.strip()
+                elif key.strip() == "flags":
+                    flags = set(val.split())
+                    break
+    except OSError:
+        pass
+    isa = next((x for x in ("avx512f", "avx2", "avx", "sse4_2") if x in flags), "")
+    return {"model": model, "isa": isa}
+
+
 def provenance(command: str | None = None) -> dict:
-    """What made a result: the command (default: this process's argv), git revision, UTC date, JAX and Python
-    versions, backend, device kind and counts. Every benchmark and experiment JSON carries one."""
+    """What made a result: the command (default: this process's argv), git revision, UTC date, JAX, jaxlib, MuJoCo and
+    Python versions, backend, device kind and counts, the host CPU (``host_cpu``) and XLA_FLAGS. Every benchmark and
+    experiment JSON carries one."""
     import datetime
     import platform
     import sys
@@ -460,13 +489,16 @@ def provenance(command: str | None = None) -> dict:
     import jax
 
     dev = jax.devices()[0]
+    cpu = host_cpu()
     return {
         "command": command if command is not None else " ".join([os.path.basename(sys.executable)] + sys.argv),
         "git_revision": git_revision() or "unknown",
         "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "jax": jax.__version__, "python": platform.python_version(),
+        "jax": jax.__version__, "jaxlib": _package_version("jaxlib"), "mujoco": _package_version("mujoco"),
+        "python": platform.python_version(),
         "backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),
         "num_devices": jax.device_count(), "cpu_count": os.cpu_count(),
+        "cpu_model": cpu["model"], "cpu_isa": cpu["isa"], "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
 

@@ -67,3 +67,21 @@ def test_concurrent_batched_cholesky_finishes_after_importing_jvf():
                              "although jvf set " + FLAG + "=false") from None
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.strip().endswith("finished")
+
+
+def test_provenance_records_the_host_cpu_versions_and_xla_flags(monkeypatch, tmp_path):
+    from jvf import logs
+
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nmodel name\t: Test CPU 9000\nflags\t\t: fpu sse4_2 avx avx2 fma\n")
+    real_open = open
+    monkeypatch.setattr("builtins.open", lambda p, *a, **k: real_open(cpuinfo if p == "/proc/cpuinfo" else p, *a, **k))
+    logs.host_cpu.cache_clear()
+    try:
+        assert logs.host_cpu() == {"model": "Test CPU 9000", "isa": "avx2"}
+        prov = logs.provenance("cmd")
+    finally:
+        logs.host_cpu.cache_clear()
+    assert (prov["cpu_model"], prov["cpu_isa"]) == ("Test CPU 9000", "avx2")
+    assert prov["jaxlib"] not in ("", "?") and prov["mujoco"] == "3.17.0"
+    assert f"{FLAG}=false" in prov["xla_flags"]  # set by importing jvf
