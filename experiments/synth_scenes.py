@@ -48,14 +48,20 @@ def pixel_tokens(frames: np.ndarray, patch: int = 16) -> np.ndarray:
     return 2.0 * patches(frames, patch) - 1.0
 
 
+def checkpoint_camera(manifest: dict) -> str:
+    """The camera a checkpoint's encoder was trained on (its manifest; "front" where it names none)."""
+    from jvf import pipeline
+
+    return pipeline.trained_camera(manifest) or "front"
+
+
 def scene_camera(manifest: dict, camera: str | None, own_encoder: bool) -> str:
     """The camera the synthetic (and real) frames are rendered with: ``camera``, else the checkpoint's trained camera.
     Another camera than the checkpoint's is refused unless the tokens do not come from the checkpoint's encoder
     (``own_encoder`` False: a fresh encoder, or raw pixel patches), since that encoder never saw such frames."""
     from envs.scene import CAMERAS
-    from jvf import pipeline
 
-    trained = pipeline.trained_camera(manifest) or "front"
+    trained = checkpoint_camera(manifest)
     if camera is None:
         return trained
     if camera not in CAMERAS:
@@ -80,8 +86,9 @@ def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, see
     from jvf import evaluate, pipeline
 
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
-    camera = scene_camera(pipeline._read_manifest(pipeline.Path(ckpt)), camera, encoder_config is None)
-    env_name = pipeline._read_manifest(pipeline.Path(ckpt)).get("env", "pick")
+    man = pipeline._read_manifest(pipeline.Path(ckpt))
+    camera = scene_camera(man, camera, encoder_config is None)
+    env_name = man.get("env", "pick")
     n_fit = max(fit_scenes)
     fit = generate(env_name, split, n_fit, seed, image_size=ecfg.image_size, camera=camera,
                    cache_dir=cache_dir, log=log)
@@ -108,7 +115,7 @@ def probe(ckpt: str, *, fit_scenes: list[int], test_scenes: int, split: str, see
             t[f"bowl_{COLOR_NAMES[c]}"] = (present, xyz[:, :2])
         targets.setdefault("fit", t) if d is fit else targets.setdefault("test", t)
     res = {"ckpt": ckpt, "env": env_name, "split": split, "camera": camera,
-           "checkpoint_camera": pipeline.trained_camera(pipeline._read_manifest(pipeline.Path(ckpt))) or "front",
+           "checkpoint_camera": checkpoint_camera(man),
            "image_size": ecfg.image_size,
            "test_scenes": test_scenes, "seed": seed,
            "encoder": encoder_info or {"from": ckpt, "patch": ecfg.patch, "width": ecfg.dim}, "features": {}}
@@ -281,6 +288,9 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
     man = pipeline._read_manifest(pipeline.Path(ckpt))
     camera = scene_camera(man, camera, tokens == "encoder" and encoder_config is None)
+    if eval_data and data_camera(eval_data) != camera:  # before any scene is rendered
+        raise ValueError(f"--eval-data {eval_data!r} was rendered with camera {data_camera(eval_data)!r}, the scenes "
+                         f"with {camera!r}")
     env_name = man.get("env", "pick")
     tx = ov.Texts(embedder(text_table))
     log(f"[synth] {len(tx.texts)} instruction texts embedded")
@@ -301,17 +311,13 @@ def value(ckpt: str, *, scenes: list[int], test_scenes: int, eval_data: str | No
     cols_fit, cols_te = (ov.instruction_colors(d) for d in (fit, test))
     real = None
     if eval_data:
-        real_camera = data_camera(eval_data)
-        if real_camera != camera:
-            raise ValueError(f"--eval-data {eval_data!r} was rendered with camera {real_camera!r}, the scenes with "
-                             f"{camera!r}")
         real = real_success_states(eval_data)
         real["z"] = featurize(real["frames"])
         real["cols"] = ov.instruction_colors(real)
         real["ti"] = tx.index(real["cols"], "heldout_paraphrase", np.random.default_rng(seed + 11))
     ti_te = tx.index(cols_te, "heldout_paraphrase", np.random.default_rng(seed + 7))
     res = {"ckpt": ckpt, "env": env_name, "split": split, "camera": camera,
-           "checkpoint_camera": pipeline.trained_camera(man) or "front", "test_scenes": test_scenes,
+           "checkpoint_camera": checkpoint_camera(man), "test_scenes": test_scenes,
            "eval_data": eval_data, "steps": steps, "batch": batch, "listwise_weight": listwise, "seed": seed,
            "modes": list(MODES), "tokens": tokens, "token_shape": list(z_fit.shape[1:]), "value_width": value_width,
            "encoder": encoder_info or {"from": ckpt, "patch": ecfg.patch, "width": ecfg.dim}, "arms": {}}
