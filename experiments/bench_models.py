@@ -23,6 +23,7 @@ import numpy as np
 from experiments.common import provenance, write_json
 from jvf import encoder as enc
 from jvf import flow as flow_mod
+from jvf import nn
 from jvf import pipeline, planners, train
 from jvf import value as value_mod
 from jvf import world_model as wm
@@ -112,21 +113,27 @@ def bench_wm(cfg, params, *, batches=(64, 256), iters=10) -> dict:
     return out
 
 
-def bench_wm_scale(cfg, *, widths=(192, 512, 1024), B: int = 256, iters: int = 5, on_result=None) -> dict:
+def bench_wm_scale(cfg, *, widths=(192, 512, 1024), B: int = 256, iters: int = 5, attention=("einsum",),
+                   on_result=None) -> dict:
     """MFU of the same train step at wider predictors (depth 12 above the default width, heads of 64): how far the
-    default model's low MFU is its size rather than the implementation. Random weights, the default token layout."""
+    default model's low MFU is its size rather than the implementation. Random weights, the default token layout.
+    One arm per attention kernel in ``attention`` (nn.ATTENTION_IMPLS; "einsum", the default, keeps the old names)."""
     out = {}
     opt = cfg.wm_train.optim()
     for w in widths:
-        wcfg = cfg.wm if w == cfg.wm.width else dataclasses.replace(cfg.wm, width=w, depth=12, heads=w // 64)
-        name = f"width{w}_depth{wcfg.depth}_B{B}"
-        try:
-            out[name] = _bench_train_step(wcfg, opt, cfg.window, B, iters)
-        except jax.errors.JaxRuntimeError as e:  # out of device memory at the largest width
-            out[name] = {"error": str(e).splitlines()[0][:300]}
-        print(f"[jvf] bench: wm {name}: {out[name]}", flush=True)
-        if on_result is not None:
-            on_result(out)
+        for impl in attention:
+            wcfg = cfg.wm if w == cfg.wm.width else dataclasses.replace(cfg.wm, width=w, depth=12, heads=w // 64)
+            wcfg = dataclasses.replace(wcfg, attention_impl=impl)
+            name = f"width{w}_depth{wcfg.depth}_B{B}" + ("" if impl == "einsum" else f"_{impl}")
+            try:
+                out[name] = _bench_train_step(wcfg, opt, cfg.window, B, iters)
+            except (jax.errors.JaxRuntimeError, ValueError, RuntimeError, NotImplementedError) as e:
+                # out of device memory at the largest width, or a kernel this backend lacks (cudnn on CPU)
+                out[name] = {"error": str(e).splitlines()[0][:300]}
+            out[name]["attention_impl"] = impl
+            print(f"[jvf] bench: wm {name}: {out[name]}", flush=True)
+            if on_result is not None:
+                on_result(out)
     return out
 
 
@@ -228,9 +235,14 @@ def main(argv=None) -> int:
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--scale-widths", default="192,512,1024", help="wm_scale: predictor widths to time")
     ap.add_argument("--scale-batch", type=int, default=256, help="wm_scale: windows per train step")
+    ap.add_argument("--scale-attention", default="einsum",
+                    help="wm_scale: comma list of attention kernels to time, of " + ", ".join(nn.ATTENTION_IMPLS))
     ap.add_argument("--out", default=None, help="default: experiments/results/bench_models_<backend>.json")
     args = ap.parse_args(argv)
     what = args.what.split(",")
+    bad = sorted(set(args.scale_attention.split(",")) - set(nn.ATTENTION_IMPLS))
+    if bad:
+        ap.error(f"unknown --scale-attention {', '.join(bad)}; choose from {', '.join(nn.ATTENTION_IMPLS)}")
     unknown = sorted(set(what) - {"wm", "wm_scale", "prior", "plan", "value_grid"})
     if unknown:
         ap.error(f"unknown --what {', '.join(unknown)}; choose from wm, wm_scale, prior, plan, value_grid")
@@ -246,6 +258,7 @@ def main(argv=None) -> int:
         print("[jvf] bench: world-model train step at wider predictors (MFU against size)", flush=True)
         res["world_model_scale"] = bench_wm_scale(cfg, widths=tuple(int(w) for w in args.scale_widths.split(",")),
                                                   B=args.scale_batch, iters=args.iters,
+                                                  attention=tuple(args.scale_attention.split(",")),
                                                   on_result=lambda r: write_json(out, {**res, "world_model_scale": r}))
         write_json(out, res)
     if "prior" in what:

@@ -3,7 +3,7 @@
 # `make data ENV=drawer EPISODES=2000` (64x64) and benchmarks its loader; ENV_S > 0 the env throughput at the batch
 # sizes ENV_BATCHES (default 4096, comma-separated) in modes ENV_MODES;
 # PLAN_S > 0 the planner latency table at K = 16, 64, 256; SCALE_S > 0 the world-model train step's MFU at wider
-# predictors; then closed-loop success with held-out paraphrases on split train for each env of ENVS (default
+# predictors (SCALE_WIDTHS, SCALE_BATCH; SCALE_ATTENTION: comma list of nn.ATTENTION_IMPLS, one arm each); then closed-loop success with held-out paraphrases on split train for each env of ENVS (default
 # "drawer pick"; ENVS= skips it), planners PLANNERS (default "select guided"), CL_EPISODES (100) each.
 # Each step has its own time limit and writes its JSON as it goes.
 # Usage (GPU machine, repo root, $OUT collects results): ENVS="drawer pick" bash experiments/gpu_eval.sh
@@ -23,7 +23,8 @@ T=.jvf_text/minilm_table.npz
 [ "${PLAN_S:-0}" -gt 0 ] && step plan "$PLAN_S" python3 -m experiments.bench_models --what plan --Ks 16,64,256 --iters 5 \
   --out "$OUT/bench_models_gpu_plan_k256.json"
 [ "${SCALE_S:-0}" -gt 0 ] && step wm_scale "$SCALE_S" python3 -m experiments.bench_models --what wm_scale --iters 5 \
-  --scale-widths "${SCALE_WIDTHS:-192,512,1024}" --scale-batch "${SCALE_BATCH:-256}" --out "$OUT/bench_models_gpu_wm_scale.json"
+  --scale-widths "${SCALE_WIDTHS:-192,512,1024}" --scale-batch "${SCALE_BATCH:-256}" \
+  --scale-attention "${SCALE_ATTENTION:-einsum}" --out "$OUT/bench_models_gpu_wm_scale.json"
 # One step per env and planner, each with its own K (CL_K_select, CL_K_guided; default 64) and time limit
 # (CL_S_select, CL_S_guided; default CL_S). Later steps of the same program hit the compilation cache: every env and
 # checkpoint of one config shares one MPC program per planner.

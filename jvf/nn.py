@@ -89,6 +89,9 @@ def init_attention(key: Array, d: int, num_heads: int, *, d_kv: int | None = Non
     }
 
 
+ATTENTION_IMPLS = ("einsum", "xla", "cudnn")
+
+
 def attention(
     p: Params,
     x: Array,
@@ -97,13 +100,20 @@ def attention(
     context: Array | None = None,
     mask: Array | None = None,
     rope: Callable[[Array, Array], tuple[Array, Array]] | None = None,
+    impl: str = "einsum",
 ) -> Array:
     """Scaled dot-product attention for one sequence.
 
     x [L, d] queries; context [S, d_kv] keys/values (defaults to x: self-attention);
     mask [L, S] bool, True = may attend; rope(q, k) -> (q, k) with q [L, h, dh], k [S, h, dh] applies rotary
     position embeddings. Returns [L, d].
+
+    impl (one of ATTENTION_IMPLS): "einsum" writes the softmax out (f32 logits [h, L, S]); "xla" and "cudnn" call
+    ``jax.nn.dot_product_attention`` with that implementation ("cudnn" is the fused flash kernel: GPU only, bf16 or
+    f16 inputs, head dim a multiple of 8). The same function up to rounding (tested for "xla").
     """
+    if impl not in ATTENTION_IMPLS:
+        raise ValueError(f"unknown attention impl {impl!r}; choose one of {', '.join(ATTENTION_IMPLS)}")
     ctx = x if context is None else context
     L, d = x.shape
     S = ctx.shape[0]
@@ -113,6 +123,11 @@ def attention(
     v = dense(p["v"], ctx).reshape(S, num_heads, dh)  # [S, h, dh]
     if rope is not None:
         q, k = rope(q, k)
+    if impl != "einsum":
+        # [1, L, h, dh] layout (batch of one; callers vmap); the mask becomes an additive bias [1, 1, L, S].
+        bias = None if mask is None else jnp.where(mask, 0.0, -1e9).astype(q.dtype)[None, None]
+        out = jax.nn.dot_product_attention(q[None], k[None], v[None], bias=bias, implementation=impl)[0]
+        return dense(p["o"], out.reshape(L, d))
     logits = jnp.einsum("lhd,shd->hls", q, k).astype(jnp.float32) / math.sqrt(dh)  # [h, L, S]
     if mask is not None:
         logits = jnp.where(mask[None], logits, jnp.finfo(jnp.float32).min)
@@ -132,9 +147,11 @@ def init_block(key: Array, d: int, num_heads: int, mlp_ratio: float = 4.0) -> Pa
     }
 
 
-def block(p: Params, x: Array, *, num_heads: int, mask: Array | None = None, rope=None) -> Array:
-    """x [L, d] -> [L, d]."""
-    x = x + attention(p["attn"], layer_norm(p["ln1"], x), num_heads=num_heads, mask=mask, rope=rope)
+def block(p: Params, x: Array, *, num_heads: int, mask: Array | None = None, rope=None,
+          attention_impl: str = "einsum") -> Array:
+    """x [L, d] -> [L, d]. attention_impl: see ``attention``'s impl."""
+    x = x + attention(p["attn"], layer_norm(p["ln1"], x), num_heads=num_heads, mask=mask, rope=rope,
+                      impl=attention_impl)
     x = x + mlp(p["mlp"], layer_norm(p["ln2"], x))
     return x
 

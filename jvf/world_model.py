@@ -49,7 +49,7 @@ COND_TOKENS = 2  # action, state
 @dataclasses.dataclass(frozen=True)
 class WorldModelConfig:
     # Fields added after checkpoints existed, with the value a checkpoint without them implies (jvf.checkpoint).
-    FIELDS_ADDED_LATER: typing.ClassVar[dict] = {"residual": False}
+    FIELDS_ADDED_LATER: typing.ClassVar[dict] = {"residual": False, "attention_impl": "einsum"}
 
     grid: tuple[int, int] = (8, 8)  # patch grid of the encoder (rows, cols); N = rows * cols
     embed_dim: int = 128  # D, the encoder's token dim
@@ -68,8 +68,14 @@ class WorldModelConfig:
     residual: bool = False  # predict z_{t+1} as z_t + a zero-initialised projection (copy-last at init)
     state_loss_weight: float = 1.0
     rope_base: float = 10_000.0
+    # Teacher-forced attention kernel (nn.ATTENTION_IMPLS): "einsum" (reference; any backend) or "cudnn" (fused flash
+    # attention, GPU with bf16 compute). The KV-cached rollout keeps its own einsum either way.
+    attention_impl: str = "einsum"
 
     def __post_init__(self):
+        if self.attention_impl not in nn.ATTENTION_IMPLS:
+            raise ValueError(f"unknown attention_impl {self.attention_impl!r}; choose one of "
+                             f"{', '.join(nn.ATTENTION_IMPLS)}")
         if self.width % self.heads:
             raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
         if nn.rope_band_dim(self.width // self.heads, 3) == 0:
@@ -185,7 +191,7 @@ def predict_full(params, cfg: WorldModelConfig, z_hist: Array, s_hist: Array, a_
     rope = nn.make_rope(positions, cfg.width // cfg.heads, cfg.rope_base)
     mask = block_causal_mask(cfg, T)
     for bp in params["blocks"]:
-        x = nn.block(bp, x, num_heads=cfg.heads, mask=mask, rope=rope)
+        x = nn.block(bp, x, num_heads=cfg.heads, mask=mask, rope=rope, attention_impl=cfg.attention_impl)
     h = x.reshape(T, L, cfg.width)
     z_next = _head_z(params, cfg, h[:, COND_TOKENS:], z_hist)  # [T, N, D]
     s_next = jax.vmap(lambda s, a, hs: _next_state(params, cfg, s, a, hs))(s_hist, a_hist, h[:, 1])  # [T, S]

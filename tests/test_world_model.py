@@ -256,3 +256,23 @@ def test_residual_predictor_starts_as_copy_last_and_matches_its_rollout(predict_
     np.testing.assert_allclose(z_tf, np.asarray(jax.vmap(lambda x: nn.layer_norm(None, x))(z + delta)), atol=1e-4)
     z_ref, _ = _iterated_predict(predict_jit, p, cfg, z[0], s[0], u)
     np.testing.assert_allclose(np.asarray(rollout_jit(p, cfg, z[0], s[0], u)[0]), np.asarray(z_ref), atol=2e-5)
+
+
+def test_fused_attention_impl_matches_einsum_and_rejects_unknown(params, predict_jit, seq):
+    """``attention_impl="xla"`` (jax.nn.dot_product_attention, the path "cudnn" shares on GPU) gives the reference
+    einsum attention's predictions, block-causal mask included; the cached rollout is unaffected; an unknown kernel
+    is refused by name."""
+    z, s, u = seq
+    fused = dataclasses.replace(CFG, attention_impl="xla")
+    ref, fz = (np.asarray(predict_jit(params, c, z, s, u)[0]) for c in (CFG, fused))
+    np.testing.assert_allclose(fz, ref, atol=1e-5)
+    # The mask still holds in the fused path: changing the last step's tokens leaves earlier outputs alone.
+    z2 = z.copy()
+    z2[-1] += 1.0
+    fz2 = np.asarray(predict_jit(params, fused, z2, s, u)[0])
+    np.testing.assert_array_equal(fz2[:-1], fz[:-1])
+    assert np.abs(fz2[-1] - fz[-1]).max() > 1e-3
+    with pytest.raises(ValueError, match="attention_impl 'flash'"):
+        dataclasses.replace(CFG, attention_impl="flash")
+    with pytest.raises(ValueError, match="attention impl 'flash'"):
+        nn.attention(params["blocks"][0]["attn"], np.zeros((3, CFG.width), np.float32), num_heads=2, impl="flash")
