@@ -68,6 +68,25 @@ def _models(cfg: pipeline.PipelineConfig, ckpt: str | None):
             "prior": flow_mod.init(k, cfg.flow), "value": value_mod.init(k, cfg.value)}
 
 
+def wm_train_model_flops(wcfg: wm.WorldModelConfig, T: int, B: int) -> float:
+    """Model FLOPs of one world-model train step on B windows of T steps (forward + backward = 3 x forward; matmuls
+    only, a multiply-add counted as 2): teacher forcing over T * L tokens with full L x L attention (the mask is dense,
+    as the einsum computes it), plus the rollout loss's k = min(rollout_steps, T) cached steps of L tokens against a
+    cache of k * L slots. L = tokens per step. The analytic count of the PaLM-style MFU: unlike XLA's cost analysis it
+    does not depend on which attention kernel runs (a fused cuDNN call reports no FLOPs there)."""
+    d, L, r = wcfg.width, wcfg.tokens_per_step, wcfg.mlp_ratio
+    N, D = wcfg.num_patches, wcfg.embed_dim
+    dense_per_token = 2 * d * d * (4 + 2 * r)  # q, k, v, o and the two MLP layers, per block
+    io_per_step = 2 * N * (D * d + d * D) + 2 * 2 * 7 * d  # patch embed + output head; state/action embeds
+    tokens_tf = T * L
+    tf = wcfg.depth * (tokens_tf * dense_per_token + 2 * 2 * tokens_tf * tokens_tf * d) + T * io_per_step
+    k = min(wcfg.rollout_steps, T)
+    S = k * L
+    roll = k * (wcfg.depth * (L * dense_per_token + 2 * 2 * L * S * d) + io_per_step)
+    fwd = tf + roll  # both terms run whatever the loss switches (the loss reports both)
+    return float(3 * B * fwd)
+
+
 def _bench_train_step(wcfg: wm.WorldModelConfig, opt, T: int, B: int, iters: int) -> dict:
     """Time one jitted world-model train step on a random batch [B, T(+1), ...]; FLOPs from XLA's cost analysis."""
     dtype = train.default_compute_dtype()
@@ -90,10 +109,12 @@ def _bench_train_step(wcfg: wm.WorldModelConfig, opt, T: int, B: int, iters: int
         ts.append(time.perf_counter() - t0)
     dt = float(np.median(ts))
     peak = _peak()
+    model_flops = wm_train_model_flops(wcfg, T, B)
     return {"step_ms": 1e3 * dt, "tokens_per_s": B * T * wcfg.tokens_per_step / dt, "flops_per_step": flops,
             "achieved_tflops": flops / dt / 1e12 if flops else None,
-            "mfu": flops / dt / peak if (flops and peak) else None, "compile_s": compile_s,
-            "compute_dtype": jnp.dtype(dtype).name}
+            "mfu": flops / dt / peak if (flops and peak) else None,  # from XLA's cost analysis
+            "model_flops_per_step": model_flops, "mfu_model": model_flops / dt / peak if peak else None,
+            "compile_s": compile_s, "compute_dtype": jnp.dtype(dtype).name}
 
 
 def bench_wm(cfg, params, *, batches=(64, 256), iters=10) -> dict:
