@@ -148,8 +148,9 @@ def bench_wm_scale(cfg, *, widths=(192, 512, 1024), B: int = 256, iters: int = 5
             name = f"width{w}_depth{wcfg.depth}_B{B}" + ("" if impl == "einsum" else f"_{impl}")
             try:
                 out[name] = _bench_train_step(wcfg, opt, cfg.window, B, iters)
-            except (jax.errors.JaxRuntimeError, ValueError, RuntimeError, NotImplementedError) as e:
-                # out of device memory at the largest width, or a kernel this backend lacks (cudnn on CPU)
+            except Exception as e:  # noqa: BLE001 - one arm's failure is its result, the others still run
+                # out of device memory at the largest width, a kernel this backend lacks (cudnn on CPU), or a JAX
+                # batching rule that rejects it (cudnn under vmap, jax 0.11.2: a TypeError)
                 out[name] = {"error": str(e).splitlines()[0][:300]}
             out[name]["attention_impl"] = impl
             print(f"[jvf] bench: wm {name}: {out[name]}", flush=True)

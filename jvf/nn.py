@@ -126,6 +126,10 @@ def attention(
     if impl != "einsum":
         # [1, L, h, dh] layout (batch of one; callers vmap); the mask becomes an additive bias [1, 1, L, S].
         bias = None if mask is None else jnp.where(mask, 0.0, -1e9).astype(q.dtype)[None, None]
+        if bias is not None and impl == "cudnn":
+            # jax 0.11.2's vmap rule for the cuDNN kernel reshapes a batched bias to [B, h, L, S], so a bias
+            # broadcast over heads fails under vmap (recorded on an H100); give it every head. Not yet timed on a GPU.
+            bias = jnp.broadcast_to(bias, (1, num_heads, L, S))
         out = jax.nn.dot_product_attention(q[None], k[None], v[None], bias=bias, implementation=impl)[0]
         return dense(p["o"], out.reshape(L, d))
     logits = jnp.einsum("lhd,shd->hls", q, k).astype(jnp.float32) / math.sqrt(dh)  # [h, L, S]
