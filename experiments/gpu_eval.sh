@@ -3,8 +3,9 @@
 # `make data ENV=drawer EPISODES=2000` (64x64) and benchmarks its loader; ENV_S > 0 the env throughput at the batch
 # sizes ENV_BATCHES (default 4096, comma-separated) in modes ENV_MODES;
 # PLAN_S > 0 the planner latency table at K = 16, 64, 256; SCALE_S > 0 the world-model train step's MFU at wider
-# predictors (SCALE_WIDTHS, SCALE_BATCH; SCALE_ATTENTION: comma list of nn.ATTENTION_IMPLS, one arm each); then closed-loop success with held-out paraphrases on split train for each env of ENVS (default
-# "drawer pick"; ENVS= skips it), planners PLANNERS (default "select guided"), CL_EPISODES (100) each.
+# predictors (SCALE_WIDTHS, SCALE_BATCH; SCALE_ATTENTION: comma list of nn.ATTENTION_IMPLS, one arm each); then
+# closed-loop success with held-out paraphrases on split train for each env of ENVS (default "drawer pick"; ENVS=
+# skips it), planners PLANNERS (default "select guided"), CL_EPISODES (100) each.
 # Each step has its own time limit and writes its JSON as it goes.
 # Usage (GPU machine, repo root, $OUT collects results): ENVS="drawer pick" bash experiments/gpu_eval.sh
 # Before the first call: ../shared/tools/device-wheels.sh && python -m experiments.slim_device_wheels (fits 64 MiB).
