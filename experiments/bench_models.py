@@ -73,11 +73,11 @@ def wm_train_model_flops(wcfg: wm.WorldModelConfig, T: int, B: int) -> float:
     only, a multiply-add counted as 2): teacher forcing over T * L tokens with full L x L attention (the mask is dense,
     as the einsum computes it), plus the rollout loss's k = min(rollout_steps, T) cached steps of L tokens against a
     cache of k * L slots. L = tokens per step. The analytic count of the PaLM-style MFU: unlike XLA's cost analysis it
-    does not depend on which attention kernel runs (a fused cuDNN call reports no FLOPs there)."""
+    does not depend on how the backend counts loops (a lax.scan body counts once there) or library calls."""
     d, L, r = wcfg.width, wcfg.tokens_per_step, wcfg.mlp_ratio
     N, D = wcfg.num_patches, wcfg.embed_dim
     dense_per_token = 2 * d * d * (4 + 2 * r)  # q, k, v, o and the two MLP layers, per block
-    io_per_step = 2 * N * (D * d + d * D) + 2 * 2 * 7 * d  # patch embed + output head; state/action embeds
+    io_per_step = 2 * N * (D * d + d * D) + 2 * (wcfg.state_dim + wcfg.action_dim) * d  # patch embed + head; s/a
     tokens_tf = T * L
     tf = wcfg.depth * (tokens_tf * dense_per_token + 2 * 2 * tokens_tf * tokens_tf * d) + T * io_per_step
     k = min(wcfg.rollout_steps, T)
@@ -88,7 +88,8 @@ def wm_train_model_flops(wcfg: wm.WorldModelConfig, T: int, B: int) -> float:
 
 
 def _bench_train_step(wcfg: wm.WorldModelConfig, opt, T: int, B: int, iters: int) -> dict:
-    """Time one jitted world-model train step on a random batch [B, T(+1), ...]; FLOPs from XLA's cost analysis."""
+    """Time one jitted world-model train step on a random batch [B, T(+1), ...]; FLOPs both from XLA's cost analysis
+    (flops_per_step, mfu) and from the analytic count wm_train_model_flops (model_flops_per_step, mfu_model)."""
     dtype = train.default_compute_dtype()
     rng = np.random.default_rng(0)
     batch = {"z": jnp.asarray(rng.standard_normal((B, T + 1, wcfg.num_patches, wcfg.embed_dim)), jnp.float32),
@@ -142,9 +143,9 @@ def bench_wm_scale(cfg, *, widths=(192, 512, 1024), B: int = 256, iters: int = 5
     out = {}
     opt = cfg.wm_train.optim()
     for w in widths:
+        wide = cfg.wm if w == cfg.wm.width else dataclasses.replace(cfg.wm, width=w, depth=12, heads=w // 64)
         for impl in attention:
-            wcfg = cfg.wm if w == cfg.wm.width else dataclasses.replace(cfg.wm, width=w, depth=12, heads=w // 64)
-            wcfg = dataclasses.replace(wcfg, attention_impl=impl)
+            wcfg = dataclasses.replace(wide, attention_impl=impl)
             name = f"width{w}_depth{wcfg.depth}_B{B}" + ("" if impl == "einsum" else f"_{impl}")
             try:
                 out[name] = _bench_train_step(wcfg, opt, cfg.window, B, iters)

@@ -259,9 +259,8 @@ def test_residual_predictor_starts_as_copy_last_and_matches_its_rollout(predict_
 
 
 def test_fused_attention_impl_matches_einsum_and_rejects_unknown(params, predict_jit, seq):
-    """``attention_impl="xla"`` (jax.nn.dot_product_attention, the path "cudnn" shares on GPU) gives the reference
-    einsum attention's predictions, block-causal mask included; the cached rollout is unaffected; an unknown kernel
-    is refused by name."""
+    """``attention_impl="xla"`` (jax.nn.dot_product_attention, the call "cudnn" makes on a GPU) gives the reference
+    einsum attention's predictions, block-causal mask included; an unknown kernel is refused by name."""
     z, s, u = seq
     fused = dataclasses.replace(CFG, attention_impl="xla")
     ref, fz = (np.asarray(predict_jit(params, c, z, s, u)[0]) for c in (CFG, fused))
