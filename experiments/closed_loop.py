@@ -77,6 +77,7 @@ def main(argv=None) -> int:
         runner = mpc.Runner(env, agent, mpc.MPCConfig(execute=args.execute,
                                                      image_size=agent.encoder.cfg.image_size))
         succ, steps, iters = [], [], []
+        outcomes = {}  # summed mpc.episode_outcomes over the batches
         t0 = time.perf_counter()
         done = 0
         while done < args.episodes:
@@ -92,6 +93,8 @@ def main(argv=None) -> int:
                 mpc.write_episode_logs(res, f"{args.log_dir}/{planner}", env_name=args.env, split=args.split,
                                        planner=planner, execute=args.execute, image_size=runner.cfg.image_size,
                                        force=True, start_index=done)
+            for name, v in mpc.episode_outcomes(res).items():
+                outcomes[name] = outcomes.get(name, 0) + v
             done += n
             k = int(np.sum(succ))
             lo, hi = evaluate.wilson(k, len(succ))
@@ -100,9 +103,12 @@ def main(argv=None) -> int:
                                 "wall_seconds": time.perf_counter() - t0,
                                 "iteration_ms_mean": 1e3 * float(np.mean(iters)) if iters else None,
                                 "batch": args.batch, "K": args.K, "execute": args.execute,
-                                "planner_config": repr(agent.planner_cfg), "complete": done >= args.episodes}
+                                "planner_config": repr(agent.planner_cfg), "complete": done >= args.episodes,
+                                "outcomes": dict(outcomes)}
             save()
-        print(f"[jvf] {planner}: {k}/{len(succ)} = {k / len(succ):.3f} (95% CI {lo:.3f}-{hi:.3f})", flush=True)
+        print(f"[jvf] {planner}: {k}/{len(succ)} = {k / len(succ):.3f} (95% CI {lo:.3f}-{hi:.3f}); episodes in which "
+              f"another instruction of the task held: {outcomes['same_task_other']} ({outcomes['same_task_other_only']} "
+              f"without the own one), another task's: {outcomes['other_task']}", flush=True)
     return 0
 
 

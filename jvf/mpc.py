@@ -259,6 +259,43 @@ class Runner:
                 "spec_override": specs is not None, "camera": self.camera}
 
 
+def episode_outcomes(result: dict) -> dict:
+    """What each episode of ``Runner.run`` achieved, beyond its own instruction's success. -> counts over episodes.
+
+    Reads every MPC iteration's ``success_all`` record (bool [E, 16], tasks.ALL_SPECS order, the state after the
+    iteration's executed actions) and counts the episodes in which, at some iteration,
+    - ``own``: the episode's own instruction held (its reported success);
+    - ``same_task_other``: another instruction of the same task held, e.g. a pick episode that lifted another block;
+    - ``same_task_other_only``: that, and the own instruction never held (the task was done on the wrong object);
+    - ``same_task_any``: some instruction of the episode's task held, own or not (for pick: some block was lifted);
+    - ``other_task``: an instruction of another task held (say, the drawer was opened during a pick episode).
+    This separates "could not do the task at all" from "did it to the wrong object" when a closed loop fails.
+    """
+    from envs.tasks import ALL_SPECS
+
+    specs = np.asarray(result["specs"], np.int64).reshape(-1, 3)  # [E, 3]
+    E = specs.shape[0]
+    recs = result["records"]
+    if not recs:
+        raise ValueError("episode_outcomes: the result holds no MPC iteration records")
+    hit = np.any(np.stack([np.asarray(r["success_all"], bool) for r in recs]), axis=0)  # [E, 16], ever held
+    if hit.shape != (E, len(ALL_SPECS)):
+        raise ValueError(f"episode_outcomes: success_all records have shape {hit.shape}, expected "
+                         f"({E}, {len(ALL_SPECS)})")
+    match = np.all(ALL_SPECS[None] == specs[:, None], axis=2)  # [E, 16]
+    if not np.all(match.any(axis=1)):
+        bad = int(np.nonzero(~match.any(axis=1))[0][0])
+        raise ValueError(f"episode_outcomes: episode {bad}'s spec {specs[bad].tolist()} is not a scene instruction")
+    own_row = np.argmax(match, axis=1)  # [E]
+    same_task = ALL_SPECS[None, :, 0] == specs[:, None, 0]  # [E, 16]
+    is_own = np.arange(len(ALL_SPECS))[None, :] == own_row[:, None]  # [E, 16]
+    own = hit[np.arange(E), own_row]
+    other = np.any(hit & same_task & ~is_own, axis=1)
+    return {"episodes": E, "own": int(own.sum()), "same_task_other": int(other.sum()),
+            "same_task_other_only": int((other & ~own).sum()), "same_task_any": int((own | other).sum()),
+            "other_task": int(np.any(hit & ~same_task, axis=1).sum())}
+
+
 def write_episode_logs(result: dict, out_dir: str | Path, *, env_name: str, split: str, planner: str,
                        execute: int, image_size: int, force: bool = False, start_index: int = 0,
                        paths: list | None = None) -> list[Path]:

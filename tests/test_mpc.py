@@ -167,3 +167,31 @@ def test_guidance_check_alpha_zero_is_select(tiny_run, tmp_path):
                                 "--out", str(out)]) == 0
     row = json.loads(out.read_text())["rows"][0]
     assert row["chunks_equal_select"] is True and row["gain_mean"] == 0.0
+
+
+def test_episode_outcomes_separate_the_wrong_object_from_no_task():
+    from envs.tasks import ALL_SPECS, NUM_INSTRUCTIONS
+
+    specs = ALL_SPECS[[1, 1, 2, 10]]  # pick block 0, pick block 0, pick block 1, stack 0 on 1
+
+    def rec(*hits):  # hits: (episode, instruction row) pairs that hold after this iteration
+        sa = np.zeros((4, NUM_INSTRUCTIONS), bool)
+        for e, j in hits:
+            sa[e, j] = True
+        return {"success_all": sa}
+
+    # episode 0 lifts block 1 then its own block 0; episode 1 only ever lifts block 2 (wrong object);
+    # episode 2 does nothing of pick but opens the drawer; episode 3 stacks block 1 on block 0 (the reverse).
+    res = {"specs": specs, "records": [rec((0, 2), (2, 0)), rec((0, 1), (1, 3)), rec((3, 12))]}
+    assert mpc.episode_outcomes(res) == {"episodes": 4, "own": 1, "same_task_other": 3, "same_task_other_only": 2,
+                                         "same_task_any": 3, "other_task": 1}
+    with pytest.raises(ValueError, match="not a scene instruction"):
+        mpc.episode_outcomes({"specs": np.array([[1, 0, 2]] * 4), "records": res["records"]})
+    with pytest.raises(ValueError, match="expected \\(1, 16\\)"):
+        mpc.episode_outcomes({"specs": specs[:1], "records": res["records"]})
+
+
+def test_episode_outcomes_own_count_is_the_reported_success(result):
+    out = mpc.episode_outcomes(result)
+    assert out["episodes"] == 1 and out["own"] == int(result["success"].sum())
+    assert out["same_task_other"] == 0  # a drawer scene has one drawer instruction
