@@ -105,7 +105,7 @@ def main(argv=None):
         "timestep": env.timestep, "substeps_per_control_step": env.n_substeps, "split": args.split, "seed": args.seed,
         "held_definition": "envs.tasks.held: the block within 0.03 m of the pad midpoint and grip < 0.75",
         "seconds_incl_compile": round(time.time() - t0, 1), "episodes": eps,
-        "trace": {k: v.round(4).tolist() for k, v in tr.items()}})
+        "trace": {k: (v.round(4) if v.dtype.kind == "f" else v).tolist() for k, v in tr.items()}})
 
 
 if __name__ == "__main__":
