@@ -64,7 +64,7 @@ def summarise(tr: dict, e: int) -> dict:
            "final_phase": int(tr["phase"][e, -1])}
     if first_held is not None:
         xy0 = tr["block_pos"][e, first_held, :2]
-        out["landed_xy_from_grasp_m"] = round(float(np.linalg.norm(tr["block_pos"][e, -1, :2] - xy0)), 4)
+        out["final_xy_from_grasp_m"] = round(float(np.linalg.norm(tr["block_pos"][e, -1, :2] - xy0)), 4)
     if lost is not None:
         out["phase_when_lost"] = int(tr["phase"][e, lost])
         lo, hi = max(0, lost - 3), min(len(z), lost + 4)
@@ -98,7 +98,7 @@ def main(argv=None):
     for e, s in enumerate(eps):
         print(f"[grasp_trace] ep {e}: held from step {s['first_held_step']}, lost at {s['lost_step']} "
               f"(phase {s.get('phase_when_lost')}), block z max {s['block_z_max']} at step {s['block_z_max_step']}, "
-              f"max speed {s['block_speed_max']} m/s, landed {s.get('landed_xy_from_grasp_m')} m away, "
+              f"max speed {s['block_speed_max']} m/s, landed {s.get('final_xy_from_grasp_m')} m away, "
               f"success {s['success']}", flush=True)
     write_json(args.out, {
         "provenance": provenance(),
