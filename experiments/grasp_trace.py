@@ -4,7 +4,7 @@ The 10 ms physics step fails the pick expert (``expert_success_10ms_cpu.md``: 2/
 every episode runs its whole script. This records, for each control step of a few vmapped episodes, the expert's
 phase, the target block's position and speed, the gripper opening and the block's distance from the pad midpoint, and
 summarises per episode: the step the grasp closed, the step the block left the hand, the block's highest point and
-how far it landed from where it was grasped.
+how far from the grasp point it ended.
 
     python -m experiments.grasp_trace --timestep 0.01 --episodes 4 --out experiments/results/grasp_trace_10ms_cpu.json
 """
@@ -98,7 +98,7 @@ def main(argv=None):
     for e, s in enumerate(eps):
         print(f"[grasp_trace] ep {e}: held from step {s['first_held_step']}, lost at {s['lost_step']} "
               f"(phase {s.get('phase_when_lost')}), block z max {s['block_z_max']} at step {s['block_z_max_step']}, "
-              f"max speed {s['block_speed_max']} m/s, landed {s.get('final_xy_from_grasp_m')} m away, "
+              f"max speed {s['block_speed_max']} m/s, ends {s.get('final_xy_from_grasp_m')} m from the grasp point, "
               f"success {s['success']}", flush=True)
     write_json(args.out, {
         "provenance": provenance(),
