@@ -45,3 +45,26 @@ def test_play_policy_bounded(reset_step, env_factory):
         assert np.all(np.isfinite(a)) and np.all(np.abs(a) <= envs.ACTION_HIGH + 1e-6)
         s = env.step(s, a)
     assert int(ps["t"]) == 3
+
+
+def test_grasp_trace_summary_finds_the_step_the_block_leaves_the_hand():
+    """experiments.grasp_trace.summarise on hand-built traces [E=2, T=6]: one grasp held to the end, one lost."""
+    import numpy as np
+
+    from experiments.grasp_trace import summarise
+
+    T = 6
+    pos = np.zeros((2, T, 3)); pos[:, :, 2] = 0.02
+    pos[0, 3:, 2] = [0.05, 0.08, 0.10]  # lifted in the hand
+    pos[1, 3, :] = [0.0, 0.1, 0.09]; pos[1, 4:, :] = [0.0, 0.3, 0.02]  # shot out at step 3, lands 0.3 m away
+    held = np.array([[0, 1, 1, 1, 1, 1], [0, 1, 1, 0, 0, 0]], bool)
+    tr = {"phase": np.array([[1, 2, 2, 3, 3, 4], [1, 2, 2, 2, 3, 3]]), "block_pos": pos,
+          "block_speed": np.array([[0, 0, 0.1, 0.1, 0.1, 0], [0, 0, 0.2, 1.5, 0.9, 0]]),
+          "grip": np.full((2, T), 0.4), "pad_dist": np.zeros((2, T)), "held": held,
+          "success": np.array([[0, 0, 0, 0, 1, 1], [0] * T], bool)}
+    a, b = summarise(tr, 0), summarise(tr, 1)
+    assert (a["first_held_step"], a["lost_step"], a["success"], a["block_z_max_step"]) == (1, None, True, 5)
+    assert a["final_xy_from_grasp_m"] == 0.0
+    assert (b["first_held_step"], b["lost_step"], b["phase_when_lost"], b["success"]) == (1, 3, 2, False)
+    assert b["block_speed_max"] == 1.5 and abs(b["final_xy_from_grasp_m"] - 0.3) < 1e-9
+    assert [r["step"] for r in b["around_loss"]] == [0, 1, 2, 3, 4, 5]
