@@ -41,6 +41,12 @@ NUM_INSTRUCTIONS = len(ALL_SPECS)
 TASK_SPEC_ROWS = {name: np.nonzero(ALL_SPECS[:, 0] == tid)[0] for name, tid in TASK_IDS.items()}
 
 
+def spec_rows(specs) -> np.ndarray:
+    """specs int [E, 3] -> int32 [E]: each spec's row in ALL_SPECS, -1 where it is not a scene instruction."""
+    match = (np.asarray(specs).reshape(-1, 3)[:, None, :] == ALL_SPECS[None]).all(-1)  # [E, 16]
+    return np.where(match.any(1), match.argmax(1), -1).astype(np.int32)
+
+
 class ObjectState(NamedTuple):
     """What the predicates read. Shapes for one env."""
     block_pos: jax.Array  # [3, 3]

@@ -288,7 +288,7 @@ def _read_manifest(root: Path) -> dict:
 
 def _episode_meta(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Derived per-episode fields from the per-step arrays: valid_steps [E], first_success [E], instruction [E]."""
-    from envs.tasks import ALL_SPECS
+    from envs.tasks import spec_rows
 
     diverged = np.asarray(arrays["diverged"], bool)  # [E, T+1]
     E, T1 = diverged.shape
@@ -296,11 +296,9 @@ def _episode_meta(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     # Transition t -> t+1 is valid iff s_{t+1} did not diverge; valid_steps = number of leading valid transitions.
     bad = diverged[:, 1:]
     valid = np.where(bad.any(1), bad.argmax(1), T).astype(np.int32)
-    specs = np.asarray(arrays["specs"], np.int32)
-    match = (specs[:, None, :] == ALL_SPECS[None]).all(-1)  # [E, 16]
-    if not match.any(1).all():
-        raise DataError(f"specs: episode(s) {np.nonzero(~match.any(1))[0].tolist()} hold a spec not in ALL_SPECS")
-    instruction = match.argmax(1).astype(np.int32)
+    instruction = spec_rows(np.asarray(arrays["specs"], np.int32))  # [E]
+    if (instruction < 0).any():
+        raise DataError(f"specs: episode(s) {np.nonzero(instruction < 0)[0].tolist()} hold a spec not in ALL_SPECS")
     own = np.asarray(arrays["success"], bool)[np.arange(E), :, instruction]  # [E, T+1]
     own = own & (np.arange(T1)[None] <= valid[:, None])
     first = np.where(own.any(1), own.argmax(1), -1).astype(np.int32)

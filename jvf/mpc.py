@@ -271,7 +271,7 @@ def episode_outcomes(result: dict) -> dict:
     - ``other_task``: an instruction of another task held (say, the drawer was opened during a pick episode).
     This separates "could not do the task at all" from "did it to the wrong object" when a closed loop fails.
     """
-    from envs.tasks import ALL_SPECS
+    from envs.tasks import ALL_SPECS, spec_rows
 
     specs = np.asarray(result["specs"], np.int64).reshape(-1, 3)  # [E, 3]
     E = specs.shape[0]
@@ -282,11 +282,10 @@ def episode_outcomes(result: dict) -> dict:
     if hit.shape != (E, len(ALL_SPECS)):
         raise ValueError(f"episode_outcomes: success_all records have shape {hit.shape}, expected "
                          f"({E}, {len(ALL_SPECS)})")
-    match = np.all(ALL_SPECS[None] == specs[:, None], axis=2)  # [E, 16]
-    if not np.all(match.any(axis=1)):
-        bad = int(np.nonzero(~match.any(axis=1))[0][0])
+    own_row = spec_rows(specs)  # [E]
+    if (own_row < 0).any():
+        bad = int(np.nonzero(own_row < 0)[0][0])
         raise ValueError(f"episode_outcomes: episode {bad}'s spec {specs[bad].tolist()} is not a scene instruction")
-    own_row = np.argmax(match, axis=1)  # [E]
     same_task = ALL_SPECS[None, :, 0] == specs[:, None, 0]  # [E, 16]
     is_own = np.arange(len(ALL_SPECS))[None, :] == own_row[:, None]  # [E, 16]
     own = hit[np.arange(E), own_row]

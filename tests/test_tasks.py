@@ -81,3 +81,10 @@ def test_success_all_relabels_every_instruction():
     expected = {(0, 0, 0), (3, 1, 0)}
     got = {tuple(int(v) for v in tasks.ALL_SPECS[i]) for i in np.nonzero(labels)[0]}
     assert got == expected
+
+
+def test_spec_rows_finds_each_instruction_and_marks_unknown_specs():
+    from envs.tasks import ALL_SPECS, spec_rows
+
+    assert spec_rows(ALL_SPECS).tolist() == list(range(len(ALL_SPECS)))
+    assert spec_rows([[1, 0, 2], [0, 0, 0]]).tolist() == [-1, 0]  # pick's b is always 0: [1, 0, 2] is no instruction
