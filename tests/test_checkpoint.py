@@ -139,6 +139,22 @@ def test_truncated_file_raises_naming_the_file(tmp_path):
         ck.load(d, cfg_cls=Cfg)
 
 
+def test_verify_files_checks_every_file_without_a_config(tmp_path):
+    d = str(tmp_path)
+    path = ck.save(d, 3, _params(), Cfg(), opt_state={"mu": np.ones(3, np.float32)})
+    meta = ck.verify_files(d)
+    assert meta["step"] == 3 and set(meta["files"]) == {"params.safetensors", "opt_state.safetensors"}
+    f = os.path.join(path, "opt_state.safetensors")
+    data = bytearray(open(f, "rb").read())
+    data[-1] ^= 0xFF  # the optimiser state, which load() of the params alone never reads
+    open(f, "wb").write(bytes(data))
+    with pytest.raises(ck.CheckpointError, match="opt_state.safetensors: sha256"):
+        ck.verify_files(d)
+    os.remove(f)
+    with pytest.raises(ck.CheckpointError, match="opt_state.safetensors missing"):
+        ck.verify_files(d)
+
+
 def test_altered_bytes_raise(tmp_path):
     d = str(tmp_path)
     path = ck.save(d, 3, _params(), Cfg())

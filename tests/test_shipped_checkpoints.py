@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+import shlex
 from pathlib import Path
 
 import jax
@@ -30,8 +31,14 @@ def test_shipped_manifest_and_stages(env):
     d = ROOT / env
     man = json.loads((d / pipeline.MANIFEST).read_text())
     assert man["env"] == env and man["format"] == "jvf.pipeline/1"
-    cfg = pipeline.get_config(man["config"])
-    assert pipeline.config_mismatch(man["configs"], cfg) == [], "manifest configs differ from the named config"
+    # the stages' training command, read back through jvf.pipeline's own command line, trains exactly the stored
+    # configs: the named config plus that command's overrides (e.g. --wm-residual, --value-steps)
+    commands = {rec["command"] for rec in man["stages"].values()}
+    assert len(commands) == 1, commands
+    argv = shlex.split(commands.pop())
+    assert argv[:3] == ["python", "-m", "jvf.pipeline"] and argv[argv.index("--config") + 1] == man["config"]
+    cfg = pipeline.config_from_args(pipeline.parser().parse_args(argv[3:]))
+    assert pipeline.config_mismatch(man["configs"], cfg) == [], "manifest configs differ from its command's config"
     assert man["data_command"][:4] == ["python", "-m", "jvf.data", "generate"] and env in man["data_command"]
     assert REV.match(man["data_git_revision"]) and man["data_counts"]["episodes"] > 0
     for stage in pipeline.STAGES:
