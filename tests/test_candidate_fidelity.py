@@ -1,0 +1,44 @@
+"""experiments.candidate_fidelity's bookkeeping on hand-built candidates (the MJX and model programs are exercised by
+the experiment itself; compiling them here would cost minutes of CI)."""
+from __future__ import annotations
+
+import numpy as np
+
+from experiments import candidate_fidelity as cf
+
+K = 4
+
+
+def _state(imag, true, dist, own, other=None, held=None):
+    r = {"score_true": np.asarray(true, np.float32), "dist": np.asarray(dist, np.float32),
+         "own_success": np.asarray(own, bool), "other_success": np.asarray(other or [False] * (K + 1), bool),
+         "held": np.asarray(held or [False] * (K + 1), bool)}
+    return cf.per_state(np.asarray(imag, np.float32), r, K)
+
+
+def test_per_state_separates_the_world_model_from_the_value():
+    # the value on real futures orders by progress (true score = -dist), but the imagined scores are reversed:
+    # select picks the worst candidate, a perfect world model would pick the best
+    dist = [0.10, 0.20, 0.30, 0.40, 0.01]  # index K = the expert chunk
+    r = _state(imag=[1, 2, 3, 4, 0.5], true=[-0.1, -0.2, -0.3, -0.4, 0.0], dist=dist,
+               own=[True, False, False, False, True])
+    assert r["rho_true_progress"] == 1.0 and r["rho_imagined_true"] == -1.0 and r["rho_imagined_progress"] == -1.0
+    assert np.isclose(r["chosen"]["dist"], 0.40) and not r["chosen"]["own_success"]
+    assert np.isclose(r["true_argmax"]["dist"], 0.10) and r["true_argmax"]["own_success"]
+    assert np.isclose(r["best_by_dist"]["dist"], 0.10)
+    assert np.isclose(r["mean_of_K"]["dist"], 0.25) and r["mean_of_K"]["own_success"] == 0.25
+    assert r["any_of_K_own_success"]
+    # the expert's chunk: imagined below all four samples (rank 4), true above all (rank 0)
+    assert r["expert"]["rank_imagined"] == 4 and r["expert"]["rank_true"] == 0 and r["expert"]["own_success"]
+    assert np.isclose(r["expert"]["imagined_minus_chosen"], -3.5)
+
+
+def test_constant_scores_give_no_rank_correlation_and_summaries_skip_them():
+    a = _state(imag=[1, 1, 1, 1, 1], true=[0, 1, 2, 3, 4], dist=[0.4, 0.3, 0.2, 0.1, 0.0], own=[False] * 5)
+    b = _state(imag=[4, 3, 2, 1, 0], true=[0, 1, 2, 3, 4], dist=[0.4, 0.3, 0.2, 0.1, 0.0], own=[False] * 5,
+               other=[True, False, False, False, False])
+    assert a["rho_imagined_true"] is None and a["rho_true_progress"] == 1.0
+    s = cf.summarise([a, b])
+    assert s["states"] == 2 and s["rho_imagined_true"] == -1.0  # only b's, a's is undefined
+    assert s["rho_true_progress"] == 1.0 and s["chosen_other_success"] == 0.5
+    assert s["expert_rank_true"] == 0.0 and s["expert_rank_imagined"] == 2.0  # a: 0 (ties do not count), b: 4
