@@ -115,6 +115,17 @@ def make_executor(env, runner: mpc.Runner):
     return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0)))
 
 
+def start_layout(starts: list[int], S: int, H: int, acts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The B = len(starts) * S start states, start-major: state b is scene ``b % S`` after ``starts[b // S]`` expert
+    steps. acts [T, S, 7]: the expert's actions from reset (T >= max(starts) + H). -> (scene [B], start [B],
+    expert_u [B, H, 7]: the expert's next H actions from each start state, its extra candidate)."""
+    acts = np.asarray(acts)
+    if acts.ndim != 3 or acts.shape[1] != S or acts.shape[0] < max(starts) + H:
+        raise ValueError(f"expert actions of shape {acts.shape}; need [>= {max(starts) + H}, {S}, 7]")
+    scene, start = np.tile(np.arange(S), len(starts)), np.repeat(np.asarray(starts, int), S)
+    return scene, start, np.stack([acts[t:t + H, i] for i, t in zip(scene, start)])
+
+
 def _rho(a, b) -> float | None:
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if np.ptp(a) == 0 or np.ptp(b) == 0:
@@ -171,7 +182,7 @@ def markdown(res: dict) -> str:
               "the H steps.", "",
               "| start step | rho(imagined, true score) | rho(true score, progress) | rho(imagined, progress) | "
               "dist: chosen / mean of K / best of K / true-score argmax / expert | success: chosen / mean of K / "
-              "expert | expert's rank of K+1, imagined / true |", "|---|---|---|---|---|---|---|"]
+              "expert | expert's rank of K+1 (0 = top), imagined / true |", "|---|---|---|---|---|---|---|"]
 
     def f(x, d=3):
         return "-" if x is None else f"{x:.{d}f}"
@@ -189,7 +200,8 @@ def markdown(res: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ckpt", required=True)
-    ap.add_argument("--env", default="pick")
+    ap.add_argument("--env", default="pick", choices=["pick"],
+                    help="progress (the named block's distance to the fingers) and the start steps are pick's")
     ap.add_argument("--split", default="train")
     ap.add_argument("--scenes", type=int, default=4)
     ap.add_argument("--starts", default="0,7,14", help="expert steps before each start state")
@@ -205,9 +217,6 @@ def main(argv=None) -> int:
         starts = []
     if not starts or min(starts) < 0 or a.scenes < 1 or a.K < 2:
         print("error: --starts needs integers >= 0, --scenes >= 1 and --K >= 2", file=sys.stderr)
-        return 2
-    if a.env not in envs.ENV_NAMES:
-        print(f"error: unknown env {a.env!r}; known: {', '.join(envs.ENV_NAMES)}", file=sys.stderr)
         return 2
     from jvf import language
 
@@ -226,25 +235,21 @@ def main(argv=None) -> int:
           flush=True)
     key = jax.random.key(a.seed)
     states_all, acts = expert_prefix(env, max(starts) + H)(jax.random.split(jax.random.fold_in(key, 0), S))
-    # start state b = (scene i, start t0); its extra candidate is the expert's actions t0 .. t0 + H - 1
-    index = [(i, t0) for t0 in starts for i in range(S)]
-    sc = np.array([i for i, _ in index])
-    tt = np.array([t for _, t in index])
-    states = jax.tree_util.tree_map(lambda x: x[tt, sc], states_all)
-    expert_u = jnp.stack([acts[t0:t0 + H, i] for i, t0 in index])  # [B, H, 7]
+    scene, start, expert_u = start_layout(starts, S, H, jax.device_get(acts))
+    index = list(zip(scene.tolist(), start.tolist()))  # state b = (scene, start step)
+    states = jax.tree_util.tree_map(lambda x: x[start, scene], states_all)
     info = jax.device_get(states.info)
     specs = np.asarray(info["spec"])
     bcol, wcol = np.asarray(info["scene"]["block_color"]), np.asarray(info["scene"]["bowl_color"])
     from envs import language as env_lang
 
     rng = np.random.default_rng(a.seed)
-    texts = []
-    for b in range(len(index)):  # one paraphrase per scene, the same at each of its start states
-        if index[b][1] == starts[0]:
-            task = tasks.TASK_NAMES[int(specs[b][0])]
-            texts.append(mpc.instruction_text(specs[b], bcol[b], wcol[b],
-                                              env_lang.sample_phrasing(rng, task, a.language_split), a.language_split))
-    texts = [texts[i] for i, _ in index]
+    scene_texts = []  # one paraphrase per scene (states 0 .. S-1 are the scenes at the first start), at every start
+    for i in range(S):
+        task = tasks.TASK_NAMES[int(specs[i][0])]
+        scene_texts.append(mpc.instruction_text(specs[i], bcol[i], wcol[i],
+                                                env_lang.sample_phrasing(rng, task, a.language_split), a.language_split))
+    texts = [scene_texts[i] for i in scene]
     c = jnp.asarray(embed(texts), jnp.float32)  # [B, 384]
 
     print(f"[candidate_fidelity] compiling + scoring {K} prior samples + the expert chunk at {len(index)} states",

@@ -455,16 +455,6 @@ def _read_checked(meta: dict, fname: str) -> bytes:
     return data
 
 
-def verify_files(ckpt_dir: str, step: int | None = None) -> dict:
-    """Check the step's meta.json and that every file it lists has its recorded size and SHA-256, without a config
-    or any decoding (a copied or unpacked checkpoint is complete and intact). Returns the meta; CheckpointError
-    names the first file that is missing, truncated or corrupt."""
-    meta = read_meta(ckpt_dir, step)
-    for fname in meta["files"]:
-        _read_checked(meta, fname)
-    return meta
-
-
 def _guard(fn):
     """Malformed metadata (a version-1 meta.json with a renamed or retyped field) -> CheckpointError, not KeyError."""
     import functools
@@ -479,6 +469,17 @@ def _guard(fn):
             raise CheckpointError(f"{ckpt_dir}: malformed checkpoint metadata ({type(e).__name__}: {e})") from e
 
     return wrapped
+
+
+@_guard
+def verify_files(ckpt_dir: str, step: int | None = None) -> dict:
+    """Check the step's meta.json and that every file it lists has its recorded size and SHA-256, without a config
+    or any decoding (a copied or unpacked checkpoint is complete and intact). Returns the meta; CheckpointError
+    names the first file that is missing, truncated or corrupt."""
+    meta = read_meta(ckpt_dir, step)
+    for fname in meta["files"]:
+        _read_checked(meta, fname)
+    return meta
 
 
 @_guard

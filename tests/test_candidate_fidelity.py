@@ -3,6 +3,7 @@ the experiment itself; compiling them here would cost minutes of CI)."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from experiments import candidate_fidelity as cf
 
@@ -42,3 +43,16 @@ def test_constant_scores_give_no_rank_correlation_and_summaries_skip_them():
     assert s["states"] == 2 and s["rho_imagined_true"] == -1.0  # only b's, a's is undefined
     assert s["rho_true_progress"] == 1.0 and s["chosen_other_success"] == 0.5
     assert s["expert_rank_true"] == 0.0 and s["expert_rank_imagined"] == 2.0  # a: 0 (ties do not count), b: 4
+
+
+def test_start_layout_pairs_each_state_with_its_scene_and_the_experts_next_actions():
+    T, S, H = 12, 3, 4
+    acts = np.arange(T * S * 7, dtype=np.float32).reshape(T, S, 7)  # acts[t, i] is unique per (step, scene)
+    scene, start, u = cf.start_layout([0, 5], S, H, acts)
+    assert scene.tolist() == [0, 1, 2, 0, 1, 2] and start.tolist() == [0, 0, 0, 5, 5, 5]
+    assert u.shape == (6, H, 7)
+    for b in range(6):
+        np.testing.assert_array_equal(u[b], acts[start[b]:start[b] + H, scene[b]])
+    np.testing.assert_array_equal(u[4, 0], acts[5, 1])
+    with pytest.raises(ValueError, match="need"):
+        cf.start_layout([0, 9], S, H, acts)  # 9 + 4 > 12 steps of expert actions

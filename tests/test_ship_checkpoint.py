@@ -110,3 +110,54 @@ def test_ship_refuses_and_leaves_the_shipped_folder_alone(tmp_path, case, capsys
     assert want in err, err
     assert (to / "pick" / "manifest.json").read_text() == "old"
     assert sorted(p.name for p in to.iterdir()) == sorted({"pick", env})  # no half-written folder left either
+
+
+@pytest.mark.parametrize("name,why", [("gpu_checkpoints/pick/../../escape", "climbs out"),
+                                      ("/gpu_checkpoints/pick/x", "absolute"),
+                                      ("gpu_checkpoints/pick//etc/x", "not a plain path"),
+                                      ("gpu_checkpoints/pick/a/./b", "not a plain path")])
+def test_member_paths_that_leave_the_folder_are_refused(name, why):
+    with pytest.raises(sc.ShipError, match=why):
+        sc.member_path(name, "gpu_checkpoints/pick/")
+    assert sc.member_path("./gpu_checkpoints/pick/value/meta.json", "gpu_checkpoints/pick/") == "value/meta.json"
+    assert sc.member_path("tmp/data/pick/manifest.json", "gpu_checkpoints/pick/") is None
+
+
+def test_a_link_member_or_another_envs_manifest_is_refused(tmp_path, capsys):
+    tars = _device_out(tmp_path, _manifest(_head(short=True)))
+    link = tmp_path / "link.tar"
+    with tarfile.open(link, "w") as tf:
+        info = tarfile.TarInfo("gpu_checkpoints/pick/value/evil")
+        info.type, info.linkname = tarfile.SYMTYPE, "/etc/passwd"
+        tf.addfile(info)
+    to = tmp_path / "checkpoints"
+    assert sc.main(["--env", "pick", "--tars", *tars, str(link), "--device-command", "x", "--to", str(to)]) == 2
+    assert "a link or device" in capsys.readouterr().err
+    other = json.loads(_manifest(_head(short=True)))
+    other["env"] = "drawer"  # a drawer manifest packed under gpu_checkpoints/pick/
+    tars = _device_out(tmp_path, json.dumps(other).encode())
+    assert sc.main(["--env", "pick", "--tars", *tars, "--device-command", "x", "--to", str(to)]) == 2
+    assert "is for env 'drawer', not 'pick'" in capsys.readouterr().err
+    assert not to.exists() or list(to.iterdir()) == []
+
+
+def test_parts_join_in_suffix_order_and_an_interrupted_ship_is_restored(tmp_path, monkeypatch):
+    tars = _device_out(tmp_path, _manifest(_head(short=True)))
+    assert sc.group_parts([tars[2], tars[0], tars[1]]) == [[tars[1], tars[2]], [tars[0]]]  # part-ab given first
+    to = tmp_path / "checkpoints"
+    (to / "pick.replaced").mkdir(parents=True)  # killed after `pick` was renamed away, before the new one moved in
+    (to / "pick.replaced" / "manifest.json").write_text("old")
+    argv = ["--env", "pick", "--tars", tars[2], tars[0], tars[1], "--device-command", "run 'a b'", "--to", str(to)]
+    restored = []
+    real = sc.read_members
+
+    def spy(t, env):  # the old folder is back in place before the new one is read
+        restored.append((to / "pick" / "manifest.json").read_text())
+        return real(t, env)
+
+    monkeypatch.setattr(sc, "read_members", spy)
+    assert sc.main(argv) == 0
+    assert restored == ["old"]
+    got = json.loads((to / "pick" / "manifest.json").read_text())
+    assert got["shipping"]["command"].endswith("--device-command 'run '\"'\"'a b'\"'\"'' --to " + str(to))
+    assert sorted(p.name for p in to.iterdir()) == ["pick"]

@@ -36,7 +36,8 @@ def test_shipped_manifest_and_stages(env):
     commands = {rec["command"] for rec in man["stages"].values()}
     assert len(commands) == 1, commands
     argv = shlex.split(commands.pop())
-    assert argv[:3] == ["python", "-m", "jvf.pipeline"] and argv[argv.index("--config") + 1] == man["config"]
+    assert argv[:3] == ["python", "-m", "jvf.pipeline"] and "--config" in argv, argv
+    assert argv[argv.index("--config") + 1] == man["config"]
     cfg = pipeline.config_from_args(pipeline.parser().parse_args(argv[3:]))
     assert pipeline.config_mismatch(man["configs"], cfg) == [], "manifest configs differ from its command's config"
     assert man["data_command"][:4] == ["python", "-m", "jvf.data", "generate"] and env in man["data_command"]
