@@ -48,6 +48,21 @@ class SynthError(ValueError):
     """A scene file that is missing, corrupt or does not fit what reads it."""
 
 
+def pose_arm(core, d, target, rot):
+    """IK iterations (``IK_ITERS``) on kinematics until the pad midpoint is at target [3] -> the posed Data."""
+    import jax
+    from mujoco import mjx
+
+    def body(qpos, _):  # carries qpos only, not the whole Data
+        dk = mjx.com_pos(core.mx, mjx.kinematics(core.mx, d.replace(qpos=qpos)))
+        pad_mid = dk.geom_xpos[core.pads].mean(0)
+        ee_target = target + (dk.site_xpos[core.ee_site] - pad_mid)
+        return qpos.at[core.arm_q].set(core._ik(dk, ee_target, rot)), None
+
+    qpos, _ = jax.lax.scan(body, d.qpos, None, length=IK_ITERS)
+    return mjx.kinematics(core.mx, d.replace(qpos=qpos))
+
+
 def make_generator(env, image_size: int, camera: str, mode_probs=None):
     """-> jitted f(keys [n]) -> dict of [n, ...]: "image" uint8 [H, W, 3], "success" bool [16], "mode" int32,
     "own" int32 (the mode's spec row, -1 for rest and grasp), "block_pos" [3, 3], "bowl_pos" [2, 3], "ee" [3],
@@ -68,17 +83,6 @@ def make_generator(env, image_size: int, camera: str, mode_probs=None):
     def spec_row(task, a, b):  # -> int32 [] row of ALL_SPECS
         hit = (specs[:, 0] == task) & (specs[:, 1] == a) & (specs[:, 2] == b)
         return jnp.argmax(hit).astype(jnp.int32)
-
-    def pose_arm(d, target, rot):
-        """IK iterations on kinematics until the pad midpoint is at target [3]."""
-        def body(qpos, _):  # carries qpos only, not the whole Data
-            dk = mjx.com_pos(core.mx, mjx.kinematics(core.mx, d.replace(qpos=qpos)))
-            pad_mid = dk.geom_xpos[core.pads].mean(0)
-            ee_target = target + (dk.site_xpos[core.ee_site] - pad_mid)
-            return qpos.at[core.arm_q].set(core._ik(dk, ee_target, rot)), None
-
-        qpos, _ = jax.lax.scan(body, d.qpos, None, length=IK_ITERS)
-        return mjx.kinematics(core.mx, d.replace(qpos=qpos))
 
     def one(key):
         k_reset, k_mode, k_ab, k_j, k_xy, k_z, k_free, k_grip, k_side = jax.random.split(key, 9)
@@ -112,7 +116,7 @@ def make_generator(env, image_size: int, camera: str, mode_probs=None):
         holding = (mode >= 1) & (mode <= 3)
         grip = jnp.where(holding, GRIP_HELD, jax.random.uniform(k_grip, (), minval=0.8, maxval=1.0))
         qpos = d.qpos.at[core.finger_q].set(grip * scene.FINGER_OPEN)
-        d = pose_arm(d.replace(qpos=qpos), hand, rot)
+        d = pose_arm(core, d.replace(qpos=qpos), hand, rot)
         pad_mid = d.geom_xpos[core.pads].mean(0)
         hand_err = jnp.linalg.norm(pad_mid - hand)  # how far IK left the pads from where the mode wanted them
         new_a = jnp.where(holding, pad_mid, new_a)  # exactly between the pads
@@ -128,6 +132,106 @@ def make_generator(env, image_size: int, camera: str, mode_probs=None):
                 "block_color": state.info["scene"]["block_color"], "bowl_color": state.info["scene"]["bowl_color"]}
 
     return jax.jit(jax.vmap(one))
+
+
+APPROACH_RADIUS = (0.0, 0.25)  # m: horizontal offset of the hand's target from the named block
+APPROACH_HEIGHT = (0.0, 0.22)  # m: the target's height above the block's centre (0.05 more where the open fingers
+                               # would cut into the block: 1.5 to 7 cm off to the side)
+APPROACH_XY = ((0.2, 0.7), (-0.35, 0.35))  # m: the target's x and y are clipped to this box over the table
+
+
+def make_approach_generator(env, image_size: int, camera: str, hands: int, radius_power: float = 1.0):
+    """Approach scenes: per layout (the env's ``reset``), block a is named and the open hand is posed kinematically at
+    ``hands`` random places around it (``APPROACH_*``), from right over it (the pre-grasp pose) to 25 cm away. The
+    frames of one layout differ only in where the hand is, as select's candidate futures from one state do.
+
+    -> jitted f(keys [n]) -> dict: "image" uint8 [n, M, H, W, 3], "pad_mid" [n, M, 3], "dist" [n, M] (pad midpoint to
+    block a, m), "hand_err" [n, M] (the IK's miss), "success" bool [n, M, 16], "target" int32 [n] (block a),
+    "own" int32 [n] (the spec row of "pick block a"), "block_pos" [n, 3, 3], "block_color" [n, 3],
+    "bowl_color" [n, 2]."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    from envs import scene, tasks
+    from envs.render import Renderer, RenderConfig
+
+    core = env.core
+    renderer = Renderer(env, RenderConfig(image_size, image_size, camera))
+    specs = jnp.asarray(tasks.ALL_SPECS)
+    lo = jnp.array([APPROACH_XY[0][0], APPROACH_XY[1][0]])
+    hi = jnp.array([APPROACH_XY[0][1], APPROACH_XY[1][1]])
+
+    def one(key):
+        k_reset, k_a, k_hands = jax.random.split(key, 3)
+        state = core._reset(env.params, k_reset, full=False)
+        d0 = state.pipeline_state
+        rot = d0.site_xmat[core.ee_site]  # the home pose's top-down orientation
+        blocks = core.object_state(d0).block_pos  # [3, 3]
+        a = jax.random.randint(k_a, (), 0, 3)
+
+        def hand(k):
+            k_r, k_th, k_h, k_g = jax.random.split(k, 4)
+            u = jax.random.uniform(k_r, ())
+            r = APPROACH_RADIUS[0] + (APPROACH_RADIUS[1] - APPROACH_RADIUS[0]) * u ** radius_power
+            th = jax.random.uniform(k_th, (), minval=0.0, maxval=2 * np.pi)
+            h = jax.random.uniform(k_h, (), minval=APPROACH_HEIGHT[0], maxval=APPROACH_HEIGHT[1])
+            h = h + jnp.where((r > 0.015) & (r < 0.07), 0.05, 0.0)
+            xy = jnp.clip(blocks[a, :2] + r * jnp.stack([jnp.cos(th), jnp.sin(th)]), lo, hi)
+            target = jnp.concatenate([xy, (blocks[a, 2] + h)[None]])  # [3]
+            grip = jax.random.uniform(k_g, (), minval=0.8, maxval=1.0)
+            d = pose_arm(core, d0.replace(qpos=d0.qpos.at[core.finger_q].set(grip * scene.FINGER_OPEN)), target, rot)
+            d = mjx.camlight(core.mx, d.replace(qvel=jnp.zeros_like(d.qvel)))
+            st = state.replace(pipeline_state=d, obs=core.obs(d))
+            o = core.object_state(d)
+            return {"image": renderer.render(st), "pad_mid": o.pad_mid,
+                    "dist": jnp.linalg.norm(o.pad_mid - o.block_pos[a]),
+                    "hand_err": jnp.linalg.norm(o.pad_mid - target), "success": tasks.success_all(o)}
+
+        out = jax.vmap(hand)(jax.random.split(k_hands, hands))
+        own = jnp.argmax((specs[:, 0] == 1) & (specs[:, 1] == a)).astype(jnp.int32)
+        return dict(out, target=a.astype(jnp.int32), own=own, block_pos=blocks,
+                    block_color=state.info["scene"]["block_color"], bowl_color=state.info["scene"]["bowl_color"])
+
+    return jax.jit(jax.vmap(one))
+
+
+def _run_chunks(gen, keys, chunk: int, log, what: str) -> dict:
+    """gen (one compiled program over ``chunk`` keys) over all keys, the last chunk padded -> numpy dict of [n, ...]."""
+    import jax
+
+    n, parts, t0 = len(keys), [], time.time()
+    for i in range(0, n, chunk):
+        k = keys[i:i + chunk]
+        if len(k) < chunk:  # one program: pad the last chunk
+            k = jax.numpy.concatenate([k, keys[:chunk - len(k)]])
+        if i == 0:
+            log(f"[synth] compiling {what}; minutes on a CPU unless cached)")
+        parts.append(jax.tree_util.tree_map(np.asarray, gen(k)))
+        log(f"[synth] {min(i + chunk, n)}/{n} scenes ({time.time() - t0:.0f} s)")
+    return {key: np.concatenate([p[key] for p in parts])[:n] for key in parts[0]}
+
+
+def generate_approach(env_name: str, split: str, n: int, seed: int, *, hands: int, image_size: int, camera: str,
+                      radius_power: float = 1.0, chunk: int = 64, log=print) -> dict:
+    """n layouts of ``make_approach_generator`` (``hands`` poses each) -> numpy dict. Raises if a pose meets any
+    instruction (an open hand above the table lifts nothing) or the IK missed by more than 3 cm in over 5% of poses."""
+    import jax
+
+    from envs.registry import make
+
+    spec = ("approach", env_name, split, image_size, camera, hands, radius_power)
+    if spec not in _GENERATORS:
+        _GENERATORS[spec] = make_approach_generator(make(env_name, split=split), image_size, camera, hands,
+                                                    radius_power)
+    out = _run_chunks(_GENERATORS[spec], jax.random.split(jax.random.key(seed), n), chunk, log,
+                      f"the approach-scene program (chunk {chunk} x {hands} hands, {image_size} px, camera {camera}")
+    if out["success"].any():
+        raise RuntimeError(f"{int(out['success'].any(-1).sum())} approach poses meet an instruction")
+    miss = float((out["hand_err"] > 0.03).mean())
+    if miss > 0.05:
+        raise RuntimeError(f"the IK missed its target by over 3 cm in {miss:.1%} of approach poses")
+    return out
 
 
 def generate(env_name: str, split: str, n: int, seed: int, *, image_size: int, camera: str, chunk: int = 256,
@@ -153,18 +257,8 @@ def generate(env_name: str, split: str, n: int, seed: int, *, image_size: int, c
     if spec not in _GENERATORS:  # one traced program per scene config, shared by the fit and test sets
         _GENERATORS[spec] = make_generator(make(env_name, split=split), image_size, camera)
     gen = _GENERATORS[spec]
-    keys = jax.random.split(jax.random.key(seed), n)
-    parts, t0 = [], time.time()
-    for i in range(0, n, chunk):
-        k = keys[i:i + chunk]
-        if len(k) < chunk:  # one program: pad the last chunk
-            k = jax.numpy.concatenate([k, keys[:chunk - len(k)]])
-        if i == 0:
-            log(f"[synth] compiling the scene program (chunk {chunk}, {image_size} px, camera {camera}; minutes on a "
-                "CPU unless cached)")
-        parts.append(jax.tree_util.tree_map(np.asarray, gen(k)))
-        log(f"[synth] {min(i + chunk, n)}/{n} scenes ({time.time() - t0:.0f} s)")
-    out = {key: np.concatenate([p[key] for p in parts])[:n] for key in parts[0]}
+    out = _run_chunks(gen, jax.random.split(jax.random.key(seed), n), chunk, log,
+                      f"the scene program (chunk {chunk}, {image_size} px, camera {camera}")
     own = out["own"]
     has = own >= 0
     bad = ~out["success"][np.nonzero(has)[0], own[has]]

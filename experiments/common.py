@@ -39,3 +39,28 @@ def write_json_and_markdown(path: str, payload: dict, markdown: str) -> None:
     checkpoint.atomic_write(md, markdown.encode())
     print(f"[jvf] wrote {md}")
     print(markdown)
+
+
+def link_agent_dir(ckpt, replaced: dict, dst, note: dict | None = None):
+    """A checkpoint dir for ``--ckpt`` (``jvf.mpc.load_agent``): the stages of ``ckpt``, each a symlink, except those
+    in ``replaced`` ({stage: dir}), linked to another dir; a manifest carrying the camera the encoder was trained on,
+    where each stage came from and ``note``. -> dst (a Path)."""
+    from pathlib import Path
+
+    from jvf import checkpoint, pipeline
+
+    ckpt, dst = Path(ckpt), Path(dst)
+    unknown = sorted(set(replaced) - set(pipeline.STAGES))
+    if unknown:
+        raise ValueError(f"unknown stage(s) {unknown}; stages: {', '.join(pipeline.STAGES)}")
+    dst.mkdir(parents=True, exist_ok=True)
+    for stage in pipeline.STAGES:
+        link = dst / stage
+        if link.is_symlink():
+            link.unlink()
+        link.symlink_to(Path(replaced.get(stage, ckpt / stage)).resolve(), target_is_directory=True)
+    src_manifest = pipeline._read_manifest(ckpt)
+    man = {"copied_from": str(ckpt), **{f"{s}_from": str(d) for s, d in replaced.items()},
+           "data_config": src_manifest.get("data_config") or {"camera": "front"}, **(note or {})}
+    checkpoint.atomic_write(str(dst / pipeline.MANIFEST), json.dumps(man, indent=1).encode())
+    return dst

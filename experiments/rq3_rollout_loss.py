@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 from pathlib import Path
 
 import jax
 
+from experiments import common
 from experiments.common import provenance, write_json
 from jvf import checkpoint, evaluate, pipeline
 from jvf import data as data_mod
@@ -34,18 +34,7 @@ def _arm_name(rollout_loss: bool) -> str:
 def link_agent_dir(ckpt: Path, world_model_dir: Path, dst: Path) -> Path:
     """A checkpoint dir for ``experiments.closed_loop --ckpt``: the encoder, prior and value of ``ckpt`` (symlinks)
     with another world model. -> dst."""
-    dst.mkdir(parents=True, exist_ok=True)
-    for stage, src in (("encoder", ckpt / "encoder"), ("prior", ckpt / "prior"), ("value", ckpt / "value"),
-                       ("world_model", world_model_dir)):
-        link = dst / stage
-        if link.is_symlink():
-            link.unlink()
-        link.symlink_to(src.resolve(), target_is_directory=True)
-    src_manifest = pipeline._read_manifest(ckpt)  # the camera the encoder was trained on travels with the agent
-    checkpoint.atomic_write(str(dst / pipeline.MANIFEST), json.dumps(
-        {"copied_from": str(ckpt), "world_model_from": str(world_model_dir),
-         "data_config": src_manifest.get("data_config") or {"camera": "front"}}, indent=1).encode())
-    return dst
+    return common.link_agent_dir(ckpt, {"world_model": world_model_dir}, dst)
 
 
 def checked_world_model_checkpoint(ckpt: Path, data_dir: str):
