@@ -27,7 +27,12 @@ Per start state it reports (then means over the states of each ``t0``):
     world model);
   * the expert chunk's rank among the K + 1 by imagined and by true score (0 = top), its distance and success.
 
-Compiles three programs (expert prefix, planning scores, chunk execution); on the 2-core CPU allow about 30 min
+``--posed-twin`` adds a control for the value's reading of real frames: every real end state is re-posed as
+``envs.synth.make_approach_generator`` poses its hands (same blocks, fingers and pad midpoint; the arm placed by the
+IK with the scene's home hand orientation), rendered and scored, giving rho(twin score, progress) beside
+rho(true score, progress) and the real hand's rotation away from home.
+
+Compiles three programs (four with ``--posed-twin``: expert prefix, planning scores, chunk execution, twins); on the 2-core CPU allow about 30 min
 for 12 states x 17 candidates. Writes the JSON and a markdown table beside it.
 """
 from __future__ import annotations
@@ -86,10 +91,11 @@ def make_scorer(runner: mpc.Runner, K: int):
     return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0)))
 
 
-def make_executor(env, runner: mpc.Runner):
+def make_executor(env, runner: mpc.Runner, keep_last: bool = False):
     """-> jitted fn(encoder, models, states [B], u [B, C, H, 7], c [B, 384]) -> per candidate [B, C]: true score of
     the last frame, own success at any step, another same-task instruction's success at any step, distance from the
-    named block to the pad midpoint at step H, held at step H."""
+    named block to the pad midpoint at step H, held at step H. With ``keep_last`` it returns (that dict, the states
+    after the H steps [B, C]) for ``make_twin_scorer``."""
     renderer = runner.renderer
 
     def one(encoder, models, state, u, c):  # u [C, H, 7]
@@ -110,7 +116,42 @@ def make_executor(env, runner: mpc.Runner):
         last, own, other, dist, held = jax.vmap(run)(u)
         z = encoder.encode_batch(jax.vmap(renderer.render)(last))  # [C, N, D]
         true = jax.vmap(lambda zz: models.terminal(models.params, zz, c))(z).astype(jnp.float32)
-        return {"score_true": true, "own_success": own, "other_success": other, "dist": dist, "held": held}
+        res = {"score_true": true, "own_success": own, "other_success": other, "dist": dist, "held": held}
+        return (res, last) if keep_last else res
+
+    return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0)))
+
+
+def make_twin_scorer(env, runner: mpc.Runner):
+    """The posed twin of each real end state, as ``envs.synth.make_approach_generator`` poses its hands: the same
+    blocks, fingers and pad midpoint, but the arm placed kinematically by the env's IK with the scene's home hand
+    orientation (its reset pose) and zero velocity. Scoring the twins separates what the approach scenes taught
+    (progress at a fixed orientation) from what differs in the real frames (the hand's orientation and the arm's
+    configuration after driving there).
+
+    -> jitted fn(encoder, models, last [B, C] states, rot [B, 3, 3] home ee orientation, c [B, 384]) -> per candidate
+    [B, C]: "score_twin" (V of the twin's frame), "twin_hand_err" (m, pad midpoint miss), "twin_rot_deg" (angle
+    between the real and the home hand orientation)."""
+    from mujoco import mjx
+
+    from envs.synth import pose_arm
+
+    renderer, core = runner.renderer, env.core
+
+    def one(encoder, models, last, rot, c):
+        def twin(st):
+            d = st.pipeline_state
+            target = core.object_state(d).pad_mid  # [3]
+            dt = pose_arm(core, d, target, rot)
+            dt = mjx.camlight(core.mx, dt.replace(qvel=jnp.zeros_like(dt.qvel)))
+            err = jnp.linalg.norm(core.object_state(dt).pad_mid - target)
+            cos = (jnp.trace(rot.T @ d.site_xmat[core.ee_site]) - 1.0) / 2.0
+            return st.replace(pipeline_state=dt, obs=core.obs(dt)), err, jnp.degrees(jnp.arccos(jnp.clip(cos, -1, 1)))
+
+        tw, err, ang = jax.vmap(twin)(last)
+        z = encoder.encode_batch(jax.vmap(renderer.render)(tw))  # [C, N, D]
+        score = jax.vmap(lambda zz: models.terminal(models.params, zz, c))(z).astype(jnp.float32)
+        return {"score_twin": score, "twin_hand_err": err, "twin_rot_deg": ang}
 
     return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0)))
 
@@ -148,10 +189,20 @@ def per_state(imag: np.ndarray, r: dict, K: int) -> dict:
         "mean_of_K": {"dist": float(dist[:K].mean()), "own_success": float(own[:K].mean()),
                       "other_success": float(other[:K].mean()), "held": float(held[:K].mean())},
         "any_of_K_own_success": bool(own[:K].any()),
+        **(_twin(r, K) if "score_twin" in r else {}),
         "expert": {"rank_imagined": int((imag[:K] > imag[K]).sum()), "rank_true": int((true[:K] > true[K]).sum()),
                    "dist": float(dist[K]), "own_success": bool(own[K]), "held": bool(held[K]),
                    "imagined_minus_chosen": float(imag[K] - imag[ch])},
     }
+
+
+def _twin(r: dict, K: int) -> dict:
+    """The posed twins' metrics over the K samples (``make_twin_scorer``)."""
+    twin, true, dist = r["score_twin"][:K], r["score_true"][:K], r["dist"][:K]
+    return {"twin": {"rho_twin_progress": _rho(twin, -dist), "rho_true_twin": _rho(true, twin),
+                     "argmax_dist": float(dist[int(np.argmax(twin))]),
+                     "hand_err_max": float(np.max(r["twin_hand_err"][:K])),
+                     "rot_deg_mean": float(np.mean(r["twin_rot_deg"][:K]))}}
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -170,7 +221,12 @@ def summarise(rows: list[dict]) -> dict:
             "chosen_other_success": mean(lambda r: r["chosen"]["other_success"]),
             "any_of_K_own_success": mean(lambda r: r["any_of_K_own_success"]),
             "expert_rank_imagined": mean(lambda r: r["expert"]["rank_imagined"]),
-            "expert_rank_true": mean(lambda r: r["expert"]["rank_true"])}
+            "expert_rank_true": mean(lambda r: r["expert"]["rank_true"]),
+            **({f"twin_{m}": mean(lambda r, m=m: r["twin"][m]) for m in TWIN_METRICS}
+               if rows and all("twin" in r for r in rows) else {})}
+
+
+TWIN_METRICS = ("rho_twin_progress", "rho_true_twin", "argmax_dist", "hand_err_max", "rot_deg_mean")
 
 
 def markdown(res: dict) -> str:
@@ -194,6 +250,16 @@ def markdown(res: dict) -> str:
                      f"{f(s['chosen_own_success'], 2)} / {f(s['mean_of_K_own_success'], 2)} / "
                      f"{f(s['expert_own_success'], 2)} | {f(s['expert_rank_imagined'], 1)} / "
                      f"{f(s['expert_rank_true'], 1)} |")
+    if any("twin_rho_twin_progress" in s for s in res["by_start"].values()):
+        lines += ["", "Posed twins (`--posed-twin`): each real end state re-posed with the home hand orientation by the "
+                  "IK, as the approach scenes are.", "",
+                  "| start step | rho(twin score, progress) | rho(true score, progress) | rho(true, twin score) | "
+                  "dist: twin-score argmax / true-score argmax | real hand's rotation from home (deg) | "
+                  "twin pad miss, max (m) |", "|---|---|---|---|---|---|---|"]
+        for t0, s in res["by_start"].items():
+            lines.append(f"| {t0} | {f(s['twin_rho_twin_progress'], 2)} | {f(s['rho_true_progress'], 2)} | "
+                         f"{f(s['twin_rho_true_twin'], 2)} | {f(s['twin_argmax_dist'])} / {f(s['true_argmax_dist'])} | "
+                         f"{f(s['twin_rot_deg_mean'], 1)} | {f(s['twin_hand_err_max'], 4)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -209,6 +275,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--language-split", default="heldout_paraphrase")
     ap.add_argument("--text-table", default=None)
+    ap.add_argument("--posed-twin", action="store_true",
+                    help="also score each real end state re-posed as the approach scenes pose the hand (home "
+                         "orientation, IK); a fourth compiled program")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     try:
@@ -257,16 +326,25 @@ def main(argv=None) -> int:
     keys = jax.random.split(jax.random.fold_in(key, 1), len(index))
     u, imag = make_scorer(runner, K)(agent.encoder, agent.models, states, c, expert_u, keys)
     print(f"[candidate_fidelity] compiling + executing {len(index)} x {K + 1} chunks of {H} steps in MJX", flush=True)
-    out = jax.device_get(make_executor(env, runner)(agent.encoder, agent.models, states, u, c))
+    executed = make_executor(env, runner, keep_last=a.posed_twin)(agent.encoder, agent.models, states, u, c)
+    if a.posed_twin:
+        executed, last = executed
+        home = jax.tree_util.tree_map(lambda x: x[0, scene], states_all).pipeline_state  # the reset states [B]
+        rot = home.site_xmat[:, env.core.ee_site]  # [B, 3, 3]
+        print(f"[candidate_fidelity] compiling + scoring the posed twins of {len(index)} x {K + 1} end states",
+              flush=True)
+        executed = dict(executed, **make_twin_scorer(env, runner)(agent.encoder, agent.models, last, rot, c))
+    out = jax.device_get(executed)
     imag = np.asarray(imag)
-    if not (np.isfinite(imag).all() and np.isfinite(out["score_true"]).all()):
+    if not (np.isfinite(imag).all() and np.isfinite(out["score_true"]).all()
+            and np.isfinite(out.get("score_twin", 0.0)).all()):
         print("error: non-finite scores", file=sys.stderr)
         return 1
     rows = [dict(per_state(imag[b], {k: np.asarray(v[b]) for k, v in out.items()}, K), scene=int(index[b][0]),
                  start=int(index[b][1]), text=texts[b], spec=specs[b].tolist()) for b in range(len(index))]
     res = {"provenance": prov, "env": a.env, "split": a.split, "language_split": a.language_split, "ckpt": a.ckpt,
            "scenes": S, "starts": starts, "K": K, "H": H, "seed": a.seed,
-           "seconds_incl_compile": round(time.time() - t_start, 1),
+           "posed_twin": a.posed_twin, "seconds_incl_compile": round(time.time() - t_start, 1),
            "overall": summarise(rows),
            "by_start": {str(t0): summarise([r for r in rows if r["start"] == t0]) for t0 in starts},
            "states": rows}

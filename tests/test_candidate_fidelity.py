@@ -56,3 +56,27 @@ def test_start_layout_pairs_each_state_with_its_scene_and_the_experts_next_actio
     np.testing.assert_array_equal(u[4, 0], acts[5, 1])
     with pytest.raises(ValueError, match="need"):
         cf.start_layout([0, 9], S, H, acts)  # 9 + 4 > 12 steps of expert actions
+
+
+def test_posed_twin_metrics_compare_the_twins_with_the_real_frames():
+    dist = [0.10, 0.20, 0.30, 0.40, 0.01]
+    # real frames ordered against progress, their posed twins with it
+    base = dict(imag=[1, 2, 3, 4, 0], true=[1, 2, 3, 4, 0], dist=dist, own=[False] * 5)
+    r = {"score_true": np.asarray(base["true"], np.float32), "dist": np.asarray(dist, np.float32),
+         "own_success": np.zeros(K + 1, bool), "other_success": np.zeros(K + 1, bool), "held": np.zeros(K + 1, bool),
+         "score_twin": np.asarray([-1, -2, -3, -4, 9], np.float32),
+         "twin_hand_err": np.asarray([0.001, 0.002, 0.004, 0.003, 0.5], np.float32),
+         "twin_rot_deg": np.asarray([10, 20, 30, 40, 90], np.float32)}
+    a = cf.per_state(np.asarray(base["imag"], np.float32), r, K)
+    assert a["rho_true_progress"] == -1.0
+    t = a["twin"]
+    assert t["rho_twin_progress"] == 1.0 and t["rho_true_twin"] == -1.0
+    assert np.isclose(t["argmax_dist"], 0.10)  # the twins' argmax is the closest sample
+    # the expert chunk (index K) is left out of every twin metric
+    assert np.isclose(t["hand_err_max"], 0.004) and np.isclose(t["rot_deg_mean"], 25.0)
+    s = cf.summarise([a, a])
+    assert s["twin_rho_twin_progress"] == 1.0 and np.isclose(s["twin_rot_deg_mean"], 25.0)
+    assert "twin_rho_twin_progress" not in cf.summarise([_state(**base)])  # no twins, no twin keys
+    md = cf.markdown({"K": K, "H": 10, "env": "pick", "ckpt": "x", "scenes": 1, "starts": [0], "provenance": {"command": "x"},
+                      "by_start": {"0": s}})
+    assert "Posed twins" in md and "| 0 | 1.00 | -1.00 | -1.00 |" in md
