@@ -329,8 +329,7 @@ def main(argv=None) -> int:
     executed = make_executor(env, runner, keep_last=a.posed_twin)(agent.encoder, agent.models, states, u, c)
     if a.posed_twin:
         executed, last = executed
-        home = jax.tree_util.tree_map(lambda x: x[0, scene], states_all).pipeline_state  # the reset states [B]
-        rot = home.site_xmat[:, env.core.ee_site]  # [B, 3, 3]
+        rot = states_all.pipeline_state.site_xmat[0, scene, env.core.ee_site]  # [B, 3, 3]: each scene's reset pose
         print(f"[candidate_fidelity] compiling + scoring the posed twins of {len(index)} x {K + 1} end states",
               flush=True)
         executed = dict(executed, **make_twin_scorer(env, runner)(agent.encoder, agent.models, last, rot, c))

@@ -30,6 +30,7 @@ import shutil
 import subprocess
 import sys
 import tarfile
+from pathlib import Path
 
 from jvf import checkpoint, pipeline
 from jvf.logs import git_revision
@@ -84,7 +85,7 @@ def read_members(tars: list[str], env: str) -> dict[str, bytes]:
     prefix = f"gpu_checkpoints/{env}/"
     files: dict[str, bytes] = {}
     for group in group_parts(tars):
-        blob = b"".join(open(p, "rb").read() for p in group)
+        blob = b"".join(Path(p).read_bytes() for p in group)
         try:
             with tarfile.open(fileobj=io.BytesIO(blob)) as tf:
                 for m in tf.getmembers():
