@@ -25,6 +25,11 @@ get a ``_synth<w>`` suffix for w > 0):
 
     python -m experiments.color_augment --ckpt checkpoints/pick --data DATA --augment 0 --synth SCENES.npz \
         --synth-weights 0,1 --eval-data OTHER_DATA --out experiments/results/synth_pipeline_value_pick_cpu.json
+
+``--distance-weights 0,1`` crosses every variant with the weight of the distance pairs
+(``jvf.pipeline.distance_batch``: the hand nearer the block an instruction names beats the farther one; work dirs
+get a ``_dist<w>`` suffix for w > 0). Every row also reports ``jvf.evaluate.nearer_block_accuracy`` on real and
+imagined latents: before success, how often the instruction whose block is nearer the hand scores higher.
 """
 from __future__ import annotations
 
@@ -45,6 +50,10 @@ def _synth_cell(r: dict) -> str:
     return "none" if not s else f"{s['scenes']} ({r['synth_weight']:g})"
 
 
+def _near(m: dict, which: str) -> str:
+    return _fmt((m.get(f"nearer_block_first_{which}") or {}).get("accuracy"))
+
+
 def markdown(res: dict) -> str:
     what = "Colour augmentation" + (" and synthetic scenes" if any(r.get("synth") for r in res["rows"]) else "")
     lines = markdown_head(f"{what} of the value trained on `{res['data']}`, scored on {scored_on(res)}", res) + [
@@ -53,20 +62,23 @@ def markdown(res: dict) -> str:
              f"frozen encoder and world model of `{res['ckpt']}` (trained on this dataset: "
              f"{res['same_data_as_ckpt']}); {res['train_episodes']} training and {res['heldout_episodes']} held-out "
              f"episodes (scored); {res['provenance']['device']} ({res['provenance']['backend']}).", "",
-             "| value trunk | color_augment | shift px | paraphrase | synthetic scenes (weight) | AUC real | "
-             "AUC imagined | own instruction first | own first, one template per task | own first, training episodes "
-             "| misses: same task, other block | progress rho | success states | train s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| value trunk | color_augment | shift px | paraphrase | synthetic scenes (weight) | distance pairs "
+             "(weight) | AUC real | AUC imagined | own instruction first | own first, one template per task | own first, "
+             "training episodes | misses: same task, other block | progress rho | nearer block first, real / imagined "
+             "| success states | train s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         m = r["metrics"]
         mode = "" if not r["color_augment"] or r.get("color_augment_mode", "permute") == "permute" else " (palette)"
         lines.append(f"| {r.get('trunk', 'attention')} | {r['color_augment']}{mode} | {r.get('shift_augment', 0)} | "
-                     f"{r.get('paraphrase_augment', 0)} | {_synth_cell(r)} | {_fmt(m.get('auc_real'))} | "
+                     f"{r.get('paraphrase_augment', 0)} | {_synth_cell(r)} | {r.get('distance_weight', 0):g} | "
+                     f"{_fmt(m.get('auc_real'))} | "
                      f"{_fmt(m.get('auc_imagined'))} | "
                      f"{_fmt(m.get('own_ranks_first'))} | {_fmt(r.get('own_first_fixed_phrasing'))} | "
                      f"{_fmt(r.get('own_first_training_episodes'))} | "
                      f"{_fmt(m.get('not_first_same_task_other_object'))} | "
-                     f"{_fmt(m.get('progress_spearman_mean'))} | {m.get('success_states')} | "
+                     f"{_fmt(m.get('progress_spearman_mean'))} | {_near(m, 'real')} / {_near(m, 'imagined')} | "
+                     f"{m.get('success_states')} | "
                      f"{r['train_seconds']:.0f} |")
     if res.get("git_dirty_files"):
         lines += ["", f"Uncommitted tracked files at run time: {', '.join(res['git_dirty_files'])}."]
@@ -103,6 +115,8 @@ def main(argv=None) -> int:
     ap.add_argument("--synth-weights", default="0",
                     help="comma-separated weights of the synthetic-scene term, each crossed with every variant "
                          "(0: without the scenes; > 0 needs --synth)")
+    ap.add_argument("--distance-weights", default="0",
+                    help="comma-separated weights of the distance pairs (PipelineConfig.distance_weight), e.g. 0,1")
     ap.add_argument("--text-table", default=None)
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
@@ -127,6 +141,12 @@ def main(argv=None) -> int:
         return fail(f"--synth-weights must be comma-separated numbers >= 0, got {args.synth_weights!r}")
     if not synth_ws or any(not w >= 0 for w in synth_ws):
         return fail(f"--synth-weights must be comma-separated numbers >= 0, got {args.synth_weights!r}")
+    try:
+        dist_ws = [float(x) for x in args.distance_weights.split(",") if x]
+    except ValueError:
+        return fail(f"--distance-weights must be comma-separated numbers >= 0, got {args.distance_weights!r}")
+    if not dist_ws or any(not w >= 0 for w in dist_ws):
+        return fail(f"--distance-weights must be comma-separated numbers >= 0, got {args.distance_weights!r}")
     if any(w > 0 for w in synth_ws) and args.synth is None:
         return fail("--synth-weights > 0 needs --synth FILE (python -m envs.synth)")
     ckpt, data_dir = Path(args.ckpt), Path(args.data)
@@ -140,7 +160,15 @@ def main(argv=None) -> int:
     if "block_seg" not in ds.optional_fields:
         return fail(f"{data_dir} has no block masks (written before block_seg existed); regenerate it")
     try:
-        base = pipeline.get_config(src["config"], value_train=args.value_steps)
+        # The checkpoint's own config where its manifest stores one (e.g. a residual world model, 6,000 value
+        # steps), else the named config's defaults; the world model is imagined with it.
+        if src.get("configs"):
+            base = checkpoint.config_from_json(src["configs"], pipeline.PipelineConfig, "the checkpoint's configs")
+        else:
+            base = pipeline.get_config(src["config"])
+        if args.value_steps is not None:
+            base = dataclasses.replace(base, value_train=dataclasses.replace(base.value_train,
+                                                                             steps=int(args.value_steps)))
         if args.value_objective is not None:
             base = dataclasses.replace(base, value_objective=args.value_objective)
         if args.seed is not None:
@@ -157,7 +185,7 @@ def main(argv=None) -> int:
             pipeline.with_value_trunk(base, t)
         if not trunks:
             raise pipeline.PipelineError("--trunk names no trunk")
-    except pipeline.PipelineError as e:
+    except (pipeline.PipelineError, checkpoint.CheckpointError) as e:
         return fail(str(e))
     digest = pipeline.dataset_digest(ds)
     eval_ds, eval_digest = ds, digest
@@ -180,15 +208,21 @@ def main(argv=None) -> int:
     command = "python -m experiments.color_augment " + " ".join(argv)
 
     runs = []
-    for trunk, p, w in ((t, p, w) for t in trunks for p in shares for w in synth_ws):
+    for trunk, p, w, dw in ((t, p, w, dw) for t in trunks for p in shares for w in synth_ws for dw in dist_ws):
         out = work / (f"aug_{p:g}" + ("" if trunk == "attention" else f"_{trunk}")
-                      + (f"_synth{w:g}" if w > 0 else "")
+                      + (f"_synth{w:g}" if w > 0 else "") + (f"_dist{dw:g}" if dw > 0 else "")
                       + (f"_shift{base.shift_augment}" if base.shift_augment else "")
                       + (f"_para{base.paraphrase_augment:g}" if base.paraphrase_augment else "")
                       + ("_palette" if p > 0 and base.color_augment_mode == "palette" else ""))
         prepare(ckpt, out, src)
-        cfg = dataclasses.replace(pipeline.with_value_trunk(base, trunk), color_augment=p, synth_weight=w)
-        print(f"[jvf] value stage with trunk {trunk}, color_augment={p:g}, synth weight {w:g} -> {out}", flush=True)
+        try:
+            cfg = dataclasses.replace(pipeline.with_value_trunk(base, trunk), color_augment=p, synth_weight=w,
+                                      distance_weight=dw)
+            pipeline.value_loss_fn(cfg)  # an objective the distance pairs cannot join is refused before training
+        except pipeline.PipelineError as e:
+            return fail(str(e))
+        print(f"[jvf] value stage with trunk {trunk}, color_augment={p:g}, synth weight {w:g}, distance weight "
+              f"{dw:g} -> {out}", flush=True)
         try:
             man = pipeline.run(src["env"], data_dir, out, cfg, stages=["value"], text_table=args.text_table,
                                progress=not args.no_progress, command=command, synth=args.synth if w > 0 else None)
@@ -198,7 +232,7 @@ def main(argv=None) -> int:
         if w > 0 and (st.get("synth") or {}).get("sha256") != synth_digest:  # a finished stage of other scenes
             return fail(f"{out} holds a value stage trained on other synthetic scenes than {args.synth!r}; delete it "
                         "or choose another --work")
-        runs.append((trunk, p, w, cfg.value, out, st))
+        runs.append((trunk, p, w, dw, cfg.value, out, st))
 
     train_eps, held_eps = pipeline.split_episodes(len(ds), base.heldout_fraction)
     from jvf.language import embedder
@@ -214,7 +248,7 @@ def main(argv=None) -> int:
     enc_params, ecfg = pipeline.load_stage(ckpt, "encoder")
     wm_params, wcfg = pipeline.load_stage(ckpt, "world_model")
     rows = []
-    for trunk, p, w, expected, out, st in runs:
+    for trunk, p, w, dw, expected, out, st in runs:
         v_params, vcfg = pipeline.load_stage(out, "value", expected)
         print(f"[jvf] evaluating trunk {trunk}, color_augment={p:g} on {len(held_eps)} held-out episodes, then "
               f"with one template per task, then on the {len(train_eps)} training episodes", flush=True)
@@ -226,6 +260,7 @@ def main(argv=None) -> int:
         rows.append({"trunk": trunk, "color_augment": p, "color_augment_mode": base.color_augment_mode,
                      "shift_augment": base.shift_augment,
                      "paraphrase_augment": base.paraphrase_augment, "synth_weight": w, "synth": st.get("synth"),
+                     "distance_weight": dw,
                      "metrics": m,
                      "own_first_fixed_phrasing": m_fixed.get("own_ranks_first"),
                      "own_first_training_episodes": m_train.get("own_ranks_first"),

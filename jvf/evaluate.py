@@ -313,6 +313,10 @@ def value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held: dict,
         s_im = scores_for(zh, e_i)
         out["auc_imagined"] = auc(s_im, labels[im])
         out["imagined_states"] = int(im.sum())
+        if "objects" in held:
+            out["nearer_block_first_imagined"] = nearer_block_accuracy(s_im, held, e_i, t_i)
+    if "objects" in held:
+        out["nearer_block_first_real"] = nearer_block_accuracy(s_real, held, ee, tt)
     # Progress along successful episodes, own instruction, t = 0 .. first_success.
     fs = np.asarray(held["first_success"])
     rhos = []
@@ -325,6 +329,32 @@ def value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held: dict,
     out["progress_spearman_mean"] = float(np.mean(rhos)) if rhos else None
     out["progress_episodes"] = len(rhos)
     return out
+
+
+def nearer_block_accuracy(scores: np.ndarray, held: dict, ep: np.ndarray, t: np.ndarray, margin: float = 0.02
+                          ) -> dict:
+    """The approach signal the distance pairs teach (``jvf.pipeline.distance_pair_indices``), scored: in states
+    before their episode's first success, for every two instructions of the episode's task that name different
+    blocks, with hand-to-block distances apart by at least ``margin`` m, how often the instruction whose block is
+    nearer the hand scores higher. scores [M, 16] (V under each scene instruction), ep, t [M] -> {"accuracy", "pairs",
+    "states"} (accuracy None where no pair qualifies, e.g. drawer)."""
+    from envs.tasks import ALL_SPECS
+
+    task, block = np.asarray(ALL_SPECS[:, 0]), np.asarray(ALL_SPECS[:, 1])
+    fs = np.asarray(held["first_success"])[ep]
+    keep = (fs < 0) | (t < fs)
+    own_task = task[np.asarray(held["instruction"])[ep]]  # [M]
+    hand = np.asarray(held["states"])[ep, t, :3]  # [M, 3]
+    blocks = np.asarray(held["objects"])[ep, t, :9].reshape(-1, 3, 3)  # [M, 3 blocks, 3]
+    d = np.linalg.norm(blocks - hand[:, None], axis=-1)[:, block]  # [M, 16]: hand to each row's block
+    rows = (task[None] == own_task[:, None]) & (task[None] > 0) & keep[:, None]  # [M, 16]
+    pair = rows[:, :, None] & rows[:, None, :] & (block[:, None] != block[None, :])[None] \
+        & (d[:, :, None] + margin <= d[:, None, :])  # [M, j_near, j_far]
+    n = int(pair.sum())
+    if not n:
+        return {"accuracy": None, "pairs": 0, "states": 0}
+    right = (scores[:, :, None] > scores[:, None, :]) & pair
+    return {"accuracy": float(right.sum() / n), "pairs": n, "states": int(pair.any((1, 2)).sum())}
 
 
 def prior_metrics(f_params, fcfg, enc_params, ecfg, held: dict, *, K: int = 64, chunks: int = 256,

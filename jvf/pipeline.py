@@ -31,6 +31,9 @@ skipped, so a killed run resumes at the first unfinished stage):
                scene-instruction texts is swapped for the same instruction in a random train phrasing.
                ``--shift-augment s`` (``PipelineConfig.shift_augment``): each episode's frames are translated by a
                random (dy, dx) of up to s pixels at every step.
+               ``--distance-weight w`` (``PipelineConfig.distance_weight``, success-BCE objectives): adds w x the
+               ranking loss on ``distance_batch``'s pairs, the hand nearer the block an instruction names beating
+               the farther one (the seed's "smaller distance to the target object beats larger").
 
 The whole dataset lives on the accelerator (uint8 frames), batches are drawn inside the jitted step, and the frozen
 encoder runs inside the step, so a training step never waits on the host. Episodes are split by index: the last
@@ -108,7 +111,7 @@ class PipelineConfig:
                                                  "contrast_weight": 1.0, "color_augment": 0.0,
                                                  "paraphrase_augment": 0.0, "shift_augment": 0,
                                                  "color_augment_mode": "permute", "synth_weight": 0.0,
-                                                 "synth_batch": 32}
+                                                 "synth_batch": 32, "distance_weight": 0.0, "distance_margin": 0.02}
 
     name: str
     jepa: jepa.JEPAConfig
@@ -152,6 +155,14 @@ class PipelineConfig:
     # instruction loss. 0 = off. Expert episodes give one layout each; these give a layout per scene.
     synth_weight: float = 0.0
     synth_batch: int = 32
+    # Value stage only: weight of the distance pairs (``distance_batch``; the seed's 4.2 signal "smaller distance to
+    # the target object beats larger"), a success-BCE objective only. Under an instruction that names a block to
+    # move, the state whose hand is nearer that block by at least distance_margin metres beats the farther one: two
+    # instructions in one state, and two steps of one episode under one instruction, before its first success.
+    # 0 = off. Successes alone order states only along each demo in time, which says little about where the hand
+    # should go among the candidates of one state, or which block the words name.
+    distance_weight: float = 0.0
+    distance_margin: float = 0.02
     heldout_fraction: float = 0.1
     seed: int = 0
 
@@ -176,6 +187,9 @@ class PipelineConfig:
         if not self.synth_weight >= 0.0 or not isinstance(self.synth_batch, int) or self.synth_batch < 1:
             raise PipelineError(f"synth_weight must be >= 0 and synth_batch a whole number >= 1, got "
                                 f"{self.synth_weight!r} and {self.synth_batch!r}")
+        if not self.distance_weight >= 0.0 or not self.distance_margin >= 0.0:
+            raise PipelineError(f"distance_weight and distance_margin must be >= 0, got {self.distance_weight!r} "
+                                f"and {self.distance_margin!r}")
 
     @property
     def encoder(self) -> enc.EncoderConfig:
@@ -743,6 +757,76 @@ def contrast_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: 
     return {"z": z, "c": data["text"][ep], "y": data["success"][ep, t].astype(jnp.float32)}  # y [n, J]
 
 
+def distance_pair_indices(key: Array, ee: Array, blocks: Array, valid: Array, first_success: Array,
+                          instruction: Array, n: int, margin: float) -> dict:
+    """"Smaller distance to the target object beats larger" (seed 4.2) as preference pairs, indices into the device
+    data. Only the instructions of the episode's own task that name a block to move count (pick, place, stack: the
+    block ALL_SPECS[j, 1]), and only steps before the episode's first success (after it a released block is left
+    behind on purpose); a task naming no block (drawer) gives weight 0.
+
+    ee [E, T+1, 3] hand (end-effector site) xyz; blocks [E, T+1, 3, 3] xyz by block index; valid [E] (steps
+    t <= valid[e] exist); first_success [E] (-1: none); instruction [E] (the episode's row of ALL_SPECS) ->
+      ep, t, j_pos, j_neg, w_instr [n]: one state, two instructions of the task whose blocks differ; j_pos's block
+        is the nearer one to the hand there, by at least margin (else weight 0);
+      ep2, t_pos, t_neg, j, w_time [n]: one instruction of the task, two steps of one episode; at t_pos the hand is
+        nearer j's block than at t_neg, by at least margin.
+    """
+    from envs.tasks import ALL_SPECS
+
+    task_of, block_of = jnp.asarray(ALL_SPECS[:, 0]), jnp.asarray(ALL_SPECS[:, 1])  # [J]
+    fs = first_success
+    last = jnp.where(fs >= 0, fs - 1, valid)  # [E]: the last step before the first success (-1: none)
+    k_a, k_b, k_j1, k_j2, k_j, k_t = jax.random.split(key, 6)
+
+    def task_rows(ep):  # [n] -> [n, J]: the rows of the episode's task that name a block
+        return (task_of[None] == task_of[instruction[ep]][:, None]) & (task_of[None] > 0)
+
+    def dist(ep, t, j):  # hand to block of row j at (ep, t) -> [n]
+        return jnp.linalg.norm(ee[ep, t] - blocks[ep, t, block_of[j]], axis=-1)
+
+    def pick_rows(k, m):
+        return jax.random.categorical(k, jnp.where(m, 0.0, -jnp.inf)).astype(jnp.int32)
+
+    ok = (last >= 0).astype(jnp.float32)  # [E]
+    ep, t = sample_starts(k_a, jnp.maximum(last, 0), 0, n)
+    m1 = task_rows(ep)
+    j1 = pick_rows(k_j1, m1)
+    m2 = m1 & (block_of[None] != block_of[j1][:, None])
+    j2 = pick_rows(k_j2, m2)
+    d1, d2 = dist(ep, t, j1), dist(ep, t, j2)
+    w_instr = (m2.any(-1) & (jnp.abs(d1 - d2) >= margin)).astype(jnp.float32) * ok[ep]
+    ep2, t1 = sample_starts(k_b, jnp.maximum(last, 0), 0, n)
+    t2 = jnp.floor(jax.random.uniform(k_t, (n,)) * (jnp.maximum(last[ep2], 0) + 1)).astype(jnp.int32)
+    m = task_rows(ep2)
+    j = pick_rows(k_j, m)
+    e1, e2 = dist(ep2, t1, j), dist(ep2, t2, j)
+    w_time = (m.any(-1) & (jnp.abs(e1 - e2) >= margin)).astype(jnp.float32) * ok[ep2]
+    near1, near_t1 = d1 <= d2, e1 <= e2
+    return {"ep": ep, "t": t, "j_pos": jnp.where(near1, j1, j2), "j_neg": jnp.where(near1, j2, j1),
+            "w_instr": w_instr, "ep2": ep2, "t_pos": jnp.where(near_t1, t1, t2), "t_neg": jnp.where(near_t1, t2, t1),
+            "j": j, "w_time": w_time}
+
+
+def distance_batch(cfg: PipelineConfig, data: dict, enc_params, wm_params, key: Array, n: int) -> dict:
+    """``distance_pair_indices``' two kinds (n each) for ``jvf.value.v_rank_loss`` -> {"z_pos", "z_neg" [2n, N, D],
+    "c_pos", "c_neg" [2n, 384], "w" [2n]}: first the instruction pairs (one latent, two texts), then the time pairs
+    (two latents, one text). Latents are real for the first n - n_im of each kind and imagined by the world model
+    for the rest (``latents_at``), so the value learns the order on the futures it will score."""
+    k_idx, k_z1, k_z2, k_z3 = jax.random.split(key, 4)
+    ix = distance_pair_indices(k_idx, data["states"][..., :3], data["objects"][..., :9].reshape(
+        data["objects"].shape[:2] + (3, 3)), data["valid"], data["first_success"], data["instruction"], n,
+        cfg.distance_margin)
+    n_im = int(round(n * cfg.imagined_fraction)) if wm_params is not None else 0
+    z = latents_at(cfg, data, enc_params, wm_params, ix["ep"], ix["t"], k_z1, n_im)  # [n, N, D]
+    z_pos = latents_at(cfg, data, enc_params, wm_params, ix["ep2"], ix["t_pos"], k_z2, n_im)
+    z_neg = latents_at(cfg, data, enc_params, wm_params, ix["ep2"], ix["t_neg"], k_z3, n_im)
+    c = data["text"][ix["ep2"], ix["j"]]  # [n, 384]
+    cat = lambda *xs: jnp.concatenate(xs, 0)  # noqa: E731
+    return {"z_pos": cat(z, z_pos), "z_neg": cat(z, z_neg),
+            "c_pos": cat(data["text"][ix["ep"], ix["j_pos"]], c), "c_neg": cat(data["text"][ix["ep"], ix["j_neg"]], c),
+            "w": cat(ix["w_instr"], ix["w_time"])}
+
+
 TD_OWN_FRACTION = 0.5  # share of TD windows scored under the episode's own instruction (the rest: uniform of 16)
 
 
@@ -880,6 +964,9 @@ def value_loss_fn(cfg: PipelineConfig):
     ``synth_value_loss`` on batch["synth"] (``synth_device``'s scenes) to the objective's loss.
     """
     vcfg, objective, B = cfg.value, cfg.value_objective, cfg.value_train.batch
+    if cfg.distance_weight > 0 and objective not in ("bce_rank", "bce_contrast", "bce"):
+        raise PipelineError(f"distance pairs (distance_weight {cfg.distance_weight}) join a success-BCE value "
+                            f"objective (bce, bce_rank or bce_contrast), not {objective!r}")
     if cfg.synth_weight > 0 and objective not in ("bce_rank", "bce_contrast", "bce"):
         raise PipelineError(f"synthetic scenes (synth_weight {cfg.synth_weight}) need a success-BCE value objective "
                             f"(bce, bce_rank or bce_contrast), not {objective!r}")
@@ -908,18 +995,25 @@ def value_loss_fn(cfg: PipelineConfig):
             key, k_sh = jax.random.split(key)
             data = shift_augmented(data, k_sh, cfg.shift_augment)
         if objective in ("bce_rank", "bce_contrast", "bce"):
+            if cfg.distance_weight > 0:  # its own key; without the term the key stream is what it always was
+                key, k_d = jax.random.split(key)
             k_b, k_c = jax.random.split(key) if objective == "bce_contrast" else (key, None)
             b = value_batch(cfg, data, enc_params, wm_params, k_b, B)
             bce = value_mod.bce_loss(params, vcfg, b["bce"])
-            metrics = {"bce": bce, "pos_rate": b["bce"]["y"].mean()}
-            if objective == "bce":
-                return bce, metrics
-            rank = value_mod.v_rank_loss(params, vcfg, b["v_rank"]) * b["v_rank"]["w"]
-            total, metrics = bce + cfg.rank_weight * rank, dict(metrics, v_rank=rank)
+            total, metrics = bce, {"bce": bce, "pos_rate": b["bce"]["y"].mean()}
+            if objective != "bce":
+                rank = value_mod.v_rank_loss(params, vcfg, b["v_rank"]) * b["v_rank"]["w"]
+                total, metrics = bce + cfg.rank_weight * rank, dict(metrics, v_rank=rank)
             if objective == "bce_contrast":
                 lw = value_mod.v_listwise_loss(params, vcfg, contrast_batch(cfg, data, enc_params, wm_params, k_c,
                                                                             max(B // 4, 1)))
                 total, metrics = total + cfg.contrast_weight * lw, dict(metrics, listwise=lw)
+            if cfg.distance_weight > 0:
+                db = distance_batch(cfg, data, enc_params, wm_params, k_d, max(B // 2, 1))
+                mask = jnp.broadcast_to(db["w"][None], (vcfg.ensemble_size,) + db["w"].shape)  # [E, 2n]
+                dist = value_mod.v_rank_loss(params, vcfg, dict(db, mask=mask))
+                total, metrics = total + cfg.distance_weight * dist, dict(metrics, distance_rank=dist,
+                                                                          distance_pairs=db["w"].mean())
             return total, metrics
         if objective == "rank":
             rb = rank_batch(cfg, data, enc_params, wm_params, key, B)
@@ -1361,6 +1455,11 @@ def parser() -> argparse.ArgumentParser:
                     help="weight of the synthetic-scene term with --synth (default 1)")
     ap.add_argument("--synth-batch", type=int, default=None,
                     help="synthetic scenes per value step with --synth (default: the config's, 32)")
+    ap.add_argument("--distance-weight", type=float, default=None,
+                    help="value stage: weight of the distance pairs (hand nearer the named block beats farther; "
+                         "PipelineConfig.distance_weight; default: the config's, 0 = off)")
+    ap.add_argument("--distance-margin", type=float, default=None,
+                    help="with --distance-weight: the smallest distance gap (m) a pair needs (default 0.02)")
     ap.add_argument("--budget", default="",
                     help="per-stage training-time caps in s, compilation excluded, e.g. encoder=40,world_model=90")
     ap.add_argument("--ckpt-every", type=int, default=500, help="mid-stage checkpoint period (steps)")
@@ -1402,6 +1501,10 @@ def config_from_args(args: argparse.Namespace) -> PipelineConfig:
         raise PipelineError("--synth-batch and --synth-weight need --synth FILE")
     if args.synth_batch is not None:
         cfg = dataclasses.replace(cfg, synth_batch=args.synth_batch)
+    if args.distance_weight is not None:
+        cfg = dataclasses.replace(cfg, distance_weight=args.distance_weight)
+    if args.distance_margin is not None:
+        cfg = dataclasses.replace(cfg, distance_margin=args.distance_margin)
     return cfg
 
 

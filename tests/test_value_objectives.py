@@ -273,3 +273,87 @@ def test_value_scaling_full_size_reproduces_the_pipeline_value_stage(tiny_run, t
     capsys.readouterr()
     assert value_scaling.main(argv + ["--sizes", f"0,{n_train + 1}"]) == 2
     assert "outside 1.." in capsys.readouterr().err
+
+
+def _distance_scene():
+    """Two episodes, T + 1 = 4 steps, blocks fixed at (0,0,0), (1,0,0), (0,1,0). Episode 0 (pick block 0, row 1)
+    succeeds at t = 3; its hand is equidistant at t = 0, near block 0 at t = 1 and near block 1 at t = 2. Episode 1
+    is a drawer episode (row 0, names no block)."""
+    blocks = np.broadcast_to(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32), (2, 4, 3, 3)).copy()
+    ee = np.zeros((2, 4, 3), np.float32)
+    ee[0, 0] = (0.5, 0.5, 0.0)  # 0.707 m from every block: no pair clears the margin
+    ee[0, 1] = (0.1, 0.0, 0.0)  # blocks 0 / 1 / 2 at 0.1 / 0.9 / 1.005 m
+    ee[0, 2] = (0.9, 0.0, 0.0)  # 0.9 / 0.1 / 1.345 m
+    ee[0, 3] = (0.0, 0.0, 0.3)  # after the first success: never drawn
+    return ee, blocks, np.array([3, 3]), np.array([3, -1]), np.array([1, 0])
+
+
+def test_distance_pair_indices_hand_made():
+    from envs.tasks import ALL_SPECS
+
+    ee, blocks, valid, fs, instr = _distance_scene()
+    n = 2000
+    fn = jax.jit(pipeline.distance_pair_indices, static_argnums=(6, 7))
+    ix = jax.device_get(fn(jax.random.key(0), jnp.asarray(ee), jnp.asarray(blocks), jnp.asarray(valid),
+                           jnp.asarray(fs), jnp.asarray(instr), n, 0.05))
+
+    def d(e, t, j):
+        return float(np.linalg.norm(ee[e, t] - blocks[e, t, ALL_SPECS[j, 1]]))
+
+    for i in range(n):
+        e, t, jp, jn = (int(ix[k][i]) for k in ("ep", "t", "j_pos", "j_neg"))
+        if e == 1:  # the drawer names no block
+            assert ix["w_instr"][i] == 0
+            continue
+        assert t <= 2 and {jp, jn} <= {1, 2, 3} and jp != jn  # pick rows, blocks differ, before the success
+        assert d(e, t, jp) <= d(e, t, jn)
+        assert ix["w_instr"][i] == float(d(e, t, jn) - d(e, t, jp) >= 0.05)
+        e2, tp, tn, j = (int(ix[k][i]) for k in ("ep2", "t_pos", "t_neg", "j"))
+        if e2 == 1:
+            assert ix["w_time"][i] == 0
+            continue
+        assert max(tp, tn) <= 2 and j in (1, 2, 3) and d(e2, tp, j) <= d(e2, tn, j)
+        assert ix["w_time"][i] == float(d(e2, tn, j) - d(e2, tp, j) >= 0.05)
+    ep0 = ix["ep"] == 0
+    assert not ix["w_instr"][ep0 & (ix["t"] == 0)].any()  # equidistant
+    # at t = 1 the pick-block-0 row (1) beats both others; at t = 2 pick block 1 (row 2) does
+    assert set(ix["j_pos"][ep0 & (ix["t"] == 1) & (ix["w_instr"] > 0)].tolist()) <= {1, 2}
+    assert 1 in ix["j_pos"][ep0 & (ix["t"] == 1)].tolist() and 2 in ix["j_pos"][ep0 & (ix["t"] == 2)].tolist()
+    assert ix["w_instr"][ep0].mean() > 0.3 and ix["w_time"][ix["ep2"] == 0].mean() > 0.3
+    none = jax.device_get(fn(jax.random.key(1), jnp.asarray(ee), jnp.asarray(blocks), jnp.asarray(valid),
+                             jnp.asarray(np.array([0, -1])), jnp.asarray(np.array([1, 0])), 64, 0.05))
+    assert not none["w_instr"].any() and not none["w_time"].any()  # success at t = 0 leaves no step before it
+
+
+def test_nearer_block_accuracy_hand_made():
+    from jvf import evaluate
+
+    ee, blocks, valid, fs, instr = _distance_scene()
+    held = {"states": np.concatenate([ee, np.zeros((2, 4, 4), np.float32)], -1),
+            "objects": np.concatenate([blocks.reshape(2, 4, 9), np.zeros((2, 4, 1), np.float32)], -1),
+            "first_success": fs, "instruction": instr}
+    ep, t = np.array([0, 0, 0, 0, 1]), np.array([0, 1, 2, 3, 1])
+    scores = np.zeros((5, 16))
+    scores[1, 1] = 1.0  # t = 1: the pick-block-0 row first; rows 2 and 3 tie (0.9 vs 1.005 m: one pair)
+    scores[2, 1] = 1.0  # t = 2: wrong, block 1 is the nearer one
+    out = evaluate.nearer_block_accuracy(scores, held, ep, t, margin=0.05)
+    # pairs: t = 1: (1 > 2), (1 > 3), (2 > 3); t = 2: (2 > 1), (2 > 3), (1 > 3); t = 0 equidistant, t = 3 after success
+    assert out["pairs"] == 6 and out["states"] == 2
+    assert out["accuracy"] == pytest.approx(3 / 6)  # right: t=1 (1>2), (1>3); t=2 (1>3). Ties (0 vs 0) count wrong
+    assert evaluate.nearer_block_accuracy(scores[4:], held, ep[4:], t[4:])["accuracy"] is None  # drawer
+
+
+def test_distance_pairs_train_the_value_stage_and_need_a_bce_objective(tiny_run, tmp_path):
+    ds, out, cfg, _ = tiny_run
+    dst = _frozen_copy(out, tmp_path / "drawer")
+    c = dataclasses.replace(cfg, distance_weight=1.0, value_train=dataclasses.replace(cfg.value_train, steps=3))
+    man = pipeline.run("drawer", ds, dst, c, stages=["value"], progress=False, command="test")
+    m = man["stages"]["value"]["metrics"]
+    assert m["steps_done"] == 3 and all(np.isfinite(v) for v in m.values()), m
+    # the synthetic episodes' hands move with t while their blocks stay put: time pairs exist
+    assert m["distance_rank"] > 0 and m["distance_pairs"] > 0
+    assert man["configs"]["fields"]["distance_weight"] == 1.0
+    with pytest.raises(pipeline.PipelineError, match="distance pairs"):
+        pipeline.value_loss_fn(dataclasses.replace(c, value_objective="td"))
+    with pytest.raises(pipeline.PipelineError, match="distance_weight and distance_margin must be >= 0"):
+        dataclasses.replace(cfg, distance_weight=-1.0)
