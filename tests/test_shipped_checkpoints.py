@@ -33,7 +33,9 @@ def test_shipped_manifest_and_stages(env):
     assert man["env"] == env and man["format"] == "jvf.pipeline/1"
     # the stages' training command, read back through jvf.pipeline's own command line, trains exactly the stored
     # configs: the named config plus that command's overrides (e.g. --wm-residual, --value-steps)
-    commands = {rec["command"] for rec in man["stages"].values()}
+    # (--pause-after only says when a bounded call saves and exits; the next call, which may pass another limit,
+    # continues the stage bit-identically, so it is left out of the comparison)
+    commands = {re.sub(r" --pause-after \S+", "", rec["command"]) for rec in man["stages"].values()}
     assert len(commands) == 1, commands
     argv = shlex.split(commands.pop())
     assert argv[:3] == ["python", "-m", "jvf.pipeline"] and "--config" in argv, argv
