@@ -187,6 +187,11 @@ def main(argv=None) -> int:
             raise pipeline.PipelineError("--trunk names no trunk")
     except (pipeline.PipelineError, checkpoint.CheckpointError) as e:
         return fail(str(e))
+    try:  # an objective the distance pairs cannot join is refused before any variant trains
+        for dw in dist_ws:
+            dataclasses.replace(base, distance_weight=dw)
+    except pipeline.PipelineError as e:
+        return fail(str(e))
     digest = pipeline.dataset_digest(ds)
     eval_ds, eval_digest = ds, digest
     if args.eval_data is not None:
@@ -215,12 +220,8 @@ def main(argv=None) -> int:
                       + (f"_para{base.paraphrase_augment:g}" if base.paraphrase_augment else "")
                       + ("_palette" if p > 0 and base.color_augment_mode == "palette" else ""))
         prepare(ckpt, out, src)
-        try:
-            cfg = dataclasses.replace(pipeline.with_value_trunk(base, trunk), color_augment=p, synth_weight=w,
-                                      distance_weight=dw)
-            pipeline.value_loss_fn(cfg)  # an objective the distance pairs cannot join is refused before training
-        except pipeline.PipelineError as e:
-            return fail(str(e))
+        cfg = dataclasses.replace(pipeline.with_value_trunk(base, trunk), color_augment=p, synth_weight=w,
+                                  distance_weight=dw)
         print(f"[jvf] value stage with trunk {trunk}, color_augment={p:g}, synth weight {w:g}, distance weight "
               f"{dw:g} -> {out}", flush=True)
         try:
@@ -250,7 +251,7 @@ def main(argv=None) -> int:
     rows = []
     for trunk, p, w, dw, expected, out, st in runs:
         v_params, vcfg = pipeline.load_stage(out, "value", expected)
-        print(f"[jvf] evaluating trunk {trunk}, color_augment={p:g} on {len(held_eps)} held-out episodes, then "
+        print(f"[jvf] evaluating trunk {trunk}, color_augment={p:g}, distance weight {dw:g} on {len(held_eps)} held-out episodes, then "
               f"with one template per task, then on the {len(train_eps)} training episodes", flush=True)
 
         def score(d):

@@ -160,7 +160,8 @@ class PipelineConfig:
     # move, the state whose hand is nearer that block by at least distance_margin metres beats the farther one: two
     # instructions in one state, and two steps of one episode under one instruction, before its first success.
     # 0 = off. Successes alone order states only along each demo in time, which says little about where the hand
-    # should go among the candidates of one state, or which block the words name.
+    # should go among the candidates of one state, or which block the words name. Measured on pick only: for place
+    # and stack the window before success also holds the release, where the hand leaves the block it just set down.
     distance_weight: float = 0.0
     distance_margin: float = 0.02
     heldout_fraction: float = 0.1
@@ -187,9 +188,12 @@ class PipelineConfig:
         if not self.synth_weight >= 0.0 or not isinstance(self.synth_batch, int) or self.synth_batch < 1:
             raise PipelineError(f"synth_weight must be >= 0 and synth_batch a whole number >= 1, got "
                                 f"{self.synth_weight!r} and {self.synth_batch!r}")
-        if not self.distance_weight >= 0.0 or not self.distance_margin >= 0.0:
-            raise PipelineError(f"distance_weight and distance_margin must be >= 0, got {self.distance_weight!r} "
-                                f"and {self.distance_margin!r}")
+        if not self.distance_weight >= 0.0 or not self.distance_margin > 0.0:
+            raise PipelineError(f"distance_weight must be >= 0 and distance_margin > 0 (a zero margin would rank "
+                                f"ties), got {self.distance_weight!r} and {self.distance_margin!r}")
+        if self.distance_weight > 0 and self.value_objective not in ("bce_rank", "bce_contrast", "bce"):
+            raise PipelineError(f"distance pairs (distance_weight {self.distance_weight}) join a success-BCE value "
+                                f"objective (bce, bce_rank or bce_contrast), not {self.value_objective!r}")
 
     @property
     def encoder(self) -> enc.EncoderConfig:
@@ -964,9 +968,6 @@ def value_loss_fn(cfg: PipelineConfig):
     ``synth_value_loss`` on batch["synth"] (``synth_device``'s scenes) to the objective's loss.
     """
     vcfg, objective, B = cfg.value, cfg.value_objective, cfg.value_train.batch
-    if cfg.distance_weight > 0 and objective not in ("bce_rank", "bce_contrast", "bce"):
-        raise PipelineError(f"distance pairs (distance_weight {cfg.distance_weight}) join a success-BCE value "
-                            f"objective (bce, bce_rank or bce_contrast), not {objective!r}")
     if cfg.synth_weight > 0 and objective not in ("bce_rank", "bce_contrast", "bce"):
         raise PipelineError(f"synthetic scenes (synth_weight {cfg.synth_weight}) need a success-BCE value objective "
                             f"(bce, bce_rank or bce_contrast), not {objective!r}")
@@ -1504,6 +1505,8 @@ def config_from_args(args: argparse.Namespace) -> PipelineConfig:
     if args.distance_weight is not None:
         cfg = dataclasses.replace(cfg, distance_weight=args.distance_weight)
     if args.distance_margin is not None:
+        if not cfg.distance_weight > 0:
+            raise PipelineError("--distance-margin needs --distance-weight W > 0")
         cfg = dataclasses.replace(cfg, distance_margin=args.distance_margin)
     return cfg
 

@@ -300,7 +300,7 @@ def test_distance_pair_indices_hand_made():
     def d(e, t, j):
         return float(np.linalg.norm(ee[e, t] - blocks[e, t, ALL_SPECS[j, 1]]))
 
-    for i in range(n):
+    for i in range(n):  # instruction pairs
         e, t, jp, jn = (int(ix[k][i]) for k in ("ep", "t", "j_pos", "j_neg"))
         if e == 1:  # the drawer names no block
             assert ix["w_instr"][i] == 0
@@ -308,12 +308,14 @@ def test_distance_pair_indices_hand_made():
         assert t <= 2 and {jp, jn} <= {1, 2, 3} and jp != jn  # pick rows, blocks differ, before the success
         assert d(e, t, jp) <= d(e, t, jn)
         assert ix["w_instr"][i] == float(d(e, t, jn) - d(e, t, jp) >= 0.05)
+    for i in range(n):  # time pairs (their episode is drawn on its own)
         e2, tp, tn, j = (int(ix[k][i]) for k in ("ep2", "t_pos", "t_neg", "j"))
         if e2 == 1:
             assert ix["w_time"][i] == 0
             continue
         assert max(tp, tn) <= 2 and j in (1, 2, 3) and d(e2, tp, j) <= d(e2, tn, j)
         assert ix["w_time"][i] == float(d(e2, tn, j) - d(e2, tp, j) >= 0.05)
+    assert (ix["ep2"] == 1).any() and (ix["ep2"] == 0).any() and (ix["ep"] == 1).any()
     ep0 = ix["ep"] == 0
     assert not ix["w_instr"][ep0 & (ix["t"] == 0)].any()  # equidistant
     # at t = 1 the pick-block-0 row (1) beats both others; at t = 2 pick block 1 (row 2) does
@@ -355,5 +357,11 @@ def test_distance_pairs_train_the_value_stage_and_need_a_bce_objective(tiny_run,
     assert man["configs"]["fields"]["distance_weight"] == 1.0
     with pytest.raises(pipeline.PipelineError, match="distance pairs"):
         pipeline.value_loss_fn(dataclasses.replace(c, value_objective="td"))
-    with pytest.raises(pipeline.PipelineError, match="distance_weight and distance_margin must be >= 0"):
+    with pytest.raises(pipeline.PipelineError, match="distance_weight must be >= 0 and distance_margin > 0"):
         dataclasses.replace(cfg, distance_weight=-1.0)
+    with pytest.raises(pipeline.PipelineError, match="distance_margin > 0"):
+        dataclasses.replace(cfg, distance_margin=0.0)
+    args = pipeline.parser().parse_args(["--env", "pick", "--data", "d", "--out", "o", "--config", "tiny",
+                                         "--distance-margin", "0.01"])
+    with pytest.raises(pipeline.PipelineError, match="--distance-margin needs --distance-weight"):
+        pipeline.config_from_args(args)
