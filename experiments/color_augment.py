@@ -129,24 +129,22 @@ def main(argv=None) -> int:
         print(f"error: {msg}", file=sys.stderr)
         return 2
 
-    try:
-        shares = [float(x) for x in args.augment.split(",") if x]
-    except ValueError:
-        return fail(f"--augment must be comma-separated numbers in [0, 1], got {args.augment!r}")
-    if not shares or any(not 0.0 <= p <= 1.0 for p in shares):
-        return fail(f"--augment must be comma-separated numbers in [0, 1], got {args.augment!r}")
-    try:
-        synth_ws = [float(x) for x in args.synth_weights.split(",") if x]
-    except ValueError:
-        return fail(f"--synth-weights must be comma-separated numbers >= 0, got {args.synth_weights!r}")
-    if not synth_ws or any(not w >= 0 for w in synth_ws):
-        return fail(f"--synth-weights must be comma-separated numbers >= 0, got {args.synth_weights!r}")
-    try:
-        dist_ws = [float(x) for x in args.distance_weights.split(",") if x]
-    except ValueError:
-        return fail(f"--distance-weights must be comma-separated numbers >= 0, got {args.distance_weights!r}")
-    if not dist_ws or any(not w >= 0 for w in dist_ws):
-        return fail(f"--distance-weights must be comma-separated numbers >= 0, got {args.distance_weights!r}")
+    def numbers(flag: str, text: str, ok, what: str) -> list[float] | None:
+        """A comma-separated list of numbers, each passing ``ok``; None (after the error) when it does not parse."""
+        try:
+            xs = [float(x) for x in text.split(",") if x]
+        except ValueError:
+            xs = []
+        if not xs or any(not ok(x) for x in xs):
+            fail(f"{flag} must be comma-separated numbers {what}, got {text!r}")
+            return None
+        return xs
+
+    shares = numbers("--augment", args.augment, lambda p: 0.0 <= p <= 1.0, "in [0, 1]")
+    synth_ws = numbers("--synth-weights", args.synth_weights, lambda w: w >= 0, ">= 0")
+    dist_ws = numbers("--distance-weights", args.distance_weights, lambda w: w >= 0, ">= 0")
+    if shares is None or synth_ws is None or dist_ws is None:
+        return 2
     if any(w > 0 for w in synth_ws) and args.synth is None:
         return fail("--synth-weights > 0 needs --synth FILE (python -m envs.synth)")
     ckpt, data_dir = Path(args.ckpt), Path(args.data)
