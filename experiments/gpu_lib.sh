@@ -1,4 +1,8 @@
 # Sourced by the one-GPU jobs (gpu_run.sh, gpu_eval.sh, gpu_bench.sh) on the device, repo root, with TAG set:
+# Upload size: the tracked tree (about 40 MiB), .whl (about 27 MiB after slim_device_wheels) and .jvf_text (4 MiB)
+# exceed the 64 MiB the device takes. Move the checkpoint folders the call does not read out of the working tree for
+# the call (e.g. experiments/checkpoints_cpu/ and the other envs' checkpoints/<env>/) and back afterwards; results
+# then list them as "uncommitted tracked files" (absent, not changed).
 # installs the carried wheels (.whl), sets the paths and the compilation cache, names the card, and defines
 #   step NAME LIMIT_S CMD...   run CMD under a time limit, its output in $OUT/NAME.log; returns CMD's exit code.
 #                              LIMIT_S 0 skips the step (timeout(1) would read 0 as "no limit").
