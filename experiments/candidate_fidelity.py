@@ -75,9 +75,10 @@ def expert_prefix(env, steps: int):
     return jax.jit(jax.vmap(episode, out_axes=(1, 1)))
 
 
-def make_scorer(runner: mpc.Runner, K: int):
+def make_scorer(runner: mpc.Runner, K: int, latents: bool = False):
     """-> jitted fn(encoder, models, states [B], c [B, 384], extra_u [B, H, 7], key) -> (u [B, K+1, H, 7],
-    imagined scores [B, K+1]): select's K prior proposals and scores, plus the extra chunk's."""
+    imagined scores [B, K+1]): select's K prior proposals and scores, plus the extra chunk's. With ``latents`` a
+    third output, the imagined last latents z_hat_H [B, K+1, N, D]."""
     renderer = runner.renderer
 
     def one(encoder, models, state, c, extra_u, key):
@@ -86,16 +87,18 @@ def make_scorer(runner: mpc.Runner, K: int):
         u = jax.vmap(lambda k: models.propose(models.params, k, z, s))(jax.random.split(key, K))  # [K, H, 7]
         u = jnp.concatenate([u, extra_u[None]])  # [K+1, H, 7]
         f = common.score_fn(models, "terminal", c)
-        return u, jax.vmap(f)(common.rollout_all(models, z, s, u))
+        z_hat = common.rollout_all(models, z, s, u)  # [K+1, H, N, D]
+        return (u, jax.vmap(f)(z_hat), z_hat[:, -1]) if latents else (u, jax.vmap(f)(z_hat))
 
     return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0)))
 
 
-def make_executor(env, runner: mpc.Runner, keep_last: bool = False):
+def make_executor(env, runner: mpc.Runner, keep_last: bool = False, latents: bool = False):
     """-> jitted fn(encoder, models, states [B], u [B, C, H, 7], c [B, 384]) -> per candidate [B, C]: true score of
     the last frame, own success at any step, another same-task instruction's success at any step, distance from the
     named block to the pad midpoint at step H, held at step H. With ``keep_last`` it returns (that dict, the states
-    after the H steps [B, C]) for ``make_twin_scorer``."""
+    after the H steps [B, C]) for ``make_twin_scorer``; with ``latents`` the dict also holds "z" [B, C, N, D], the
+    encoded last frames."""
     renderer = runner.renderer
 
     def one(encoder, models, state, u, c):  # u [C, H, 7]
@@ -116,7 +119,8 @@ def make_executor(env, runner: mpc.Runner, keep_last: bool = False):
         last, own, other, dist, held = jax.vmap(run)(u)
         z = encoder.encode_batch(jax.vmap(renderer.render)(last))  # [C, N, D]
         true = jax.vmap(lambda zz: models.terminal(models.params, zz, c))(z).astype(jnp.float32)
-        res = {"score_true": true, "own_success": own, "other_success": other, "dist": dist, "held": held}
+        res = {"score_true": true, "own_success": own, "other_success": other, "dist": dist, "held": held,
+               **({"z": z} if latents else {})}
         return (res, last) if keep_last else res
 
     return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0)))
