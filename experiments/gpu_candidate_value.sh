@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One-GPU run of experiments.candidate_value on the shipped pick checkpoint, then closed loops (select, K = 64,
 # held-out paraphrases, split train, 100 episodes per seed) of the fine-tuned value over SEEDS, and of the shipped
-# value over BASE_SEEDS (a baseline on the same card). The fine-tuned value stage is packed into $OUT.
+# value over BASE_SEEDS (a baseline on the same card; default 1, empty for none). The fine-tuned value stage is packed into $OUT.
 # Usage (GPU machine, repo root): JVF_GIT_REV=<HEAD> bash experiments/gpu_candidate_value.sh
 #   SCENES, TEST_SCENES, STARTS, ROUNDS, STEPS, BATCH, EXTRA (more candidate_value flags); CV_S, CL_S (step limits).
 # Before the first call: ../shared/tools/device-wheels.sh && python -m experiments.slim_device_wheels (fits 64 MiB).
@@ -16,7 +16,7 @@ step candidate_value "${CV_S:-330}" python3 -m experiments.candidate_value --ckp
 for s in ${SEEDS:-0 1}; do [ -f "$W/value/latest" ] && step "cl_cv_seed$s" "${CL_S:-100}" python3 -m experiments.closed_loop \
   --ckpt "$W/agent/pick" --env pick --planners select --episodes 100 --batch 50 --candidate-batch 16 --seed "$s" \
   --text-table "$T" --out "$OUT/closed_loop_pick_candidate_value_seed${s}_gpu.json"; done
-for s in ${BASE_SEEDS:-1}; do step "cl_shipped_seed$s" "${CL_S:-100}" python3 -m experiments.closed_loop \
+for s in ${BASE_SEEDS-1}; do step "cl_shipped_seed$s" "${CL_S:-100}" python3 -m experiments.closed_loop \
   --ckpt checkpoints/pick --env pick --planners select --episodes 100 --batch 50 --candidate-batch 16 --seed "$s" \
   --text-table "$T" --out "$OUT/closed_loop_pick_shipped_seed${s}_gpu.json"; done
 tar -cf "$OUT/value_candidate.tar" -C "$W" value agent/pick/manifest.json 2>/dev/null
