@@ -84,9 +84,14 @@ def approach_texts(tx: ov.Texts, scenes: dict, split: str, rng: np.random.Genera
 
 
 def finetune(v_params, vcfg, z_app, dist, c_app_rows, z_mode, cols_mode, tx: ov.Texts, *, steps: int, batch: int,
-             rank_weight: float, margin: float, lr: float, seed: int, log=print):
+             rank_weight: float, margin: float, lr: float, seed: int, log=print, instr_pairs=None,
+             instr_weight: float = 0.0):
     """Fine-tune the value (step 3 of the module docstring). z_app [n, M, N, D], dist [n, M], c_app_rows [n],
-    z_mode [m, N, D], cols_mode [m, 16, 2]. -> (params, last metrics)."""
+    z_mode [m, N, D], cols_mode [m, 16, 2]. -> (params, last metrics).
+
+    ``instr_pairs`` (with ``instr_weight`` > 0) adds ``instr_weight`` x a ranking loss between two instructions in one
+    state: a host function (rng, batch) -> {"z_i" [batch, N, D], "pos", "neg" [batch] text rows of ``tx``, "w_i"
+    [batch] pair weights}, drawn after the other batch parts of each step; without it the rng stream is unchanged."""
     import jax
     import jax.numpy as jnp
 
@@ -109,7 +114,12 @@ def finetune(v_params, vcfg, z_app, dist, c_app_rows, z_mode, cols_mode, tx: ov.
         cs = table[b["ti_mode"]]  # [Bm, 16, 384]
         y = jax.nn.sigmoid(jax.lax.stop_gradient(value_mod.instruction_logits(v0, vcfg, b["z_mode"], cs))).mean(0)
         distill, _ = value_mod.instruction_grid_losses(params, vcfg, {"z": b["z_mode"], "c": cs, "y": y})
-        return rank_weight * rank + distill, {"rank": rank, "distill": distill}
+        if "z_i" not in b:
+            return rank_weight * rank + distill, {"rank": rank, "distill": distill}
+        instr = value_mod.v_rank_loss(params, vcfg, {  # one latent, two texts: the nearer block's beats the other's
+            "z_pos": b["z_i"], "z_neg": b["z_i"], "c_pos": table[b["pos"]], "c_neg": table[b["neg"]],
+            "mask": jnp.broadcast_to(b["w_i"][None], (vcfg.ensemble_size,) + b["w_i"].shape)})
+        return rank_weight * rank + distill + instr_weight * instr, {"rank": rank, "distill": distill, "instr": instr}
 
     ocfg = train_mod.OptimConfig(lr=lr, warmup_steps=min(50, steps // 10), decay_steps=steps)
     opt = train_mod.make_optimizer(ocfg)
@@ -122,12 +132,15 @@ def finetune(v_params, vcfg, z_app, dist, c_app_rows, z_mode, cols_mode, tx: ov.
         ia, im = rng.integers(len(z_app), size=batch), rng.integers(len(z_mode), size=batch)
         b = {"z_app": jnp.asarray(z_app[ia]), "c_app": jnp.asarray(c_app_rows[ia]), "w": jnp.asarray(w_all[ia]),
              "z_mode": jnp.asarray(z_mode[im]), "ti_mode": jnp.asarray(tx.index(cols_mode[im], "train", rng))}
+        if instr_pairs is not None and instr_weight > 0:
+            b.update({k: jnp.asarray(v) for k, v in instr_pairs(rng, batch).items()})
         if k == 0:
             log("[approach_value] compiling the train step")
         state, met = step(state, b)
         if k == 0 or (k + 1) % max(steps // 10, 1) == 0:
             log(f"[approach_value]   step {k + 1}/{steps}: rank {float(met['rank']):.4f} distill "
-                f"{float(met['distill']):.4f} ({time.time() - t0:.0f} s)")
+                f"{float(met['distill']):.4f}" + (f" instr {float(met['instr']):.4f}" if "instr" in met else "")
+                + f" ({time.time() - t0:.0f} s)")
     return jax.device_get(state.params), {k: float(v) for k, v in met.items()}
 
 

@@ -98,7 +98,7 @@ def make_executor(env, runner: mpc.Runner, keep_last: bool = False, latents: boo
     the last frame, own success at any step, another same-task instruction's success at any step, distance from the
     named block to the pad midpoint at step H, held at step H. With ``keep_last`` it returns (that dict, the states
     after the H steps [B, C]) for ``make_twin_scorer``; with ``latents`` the dict also holds "z" [B, C, N, D], the
-    encoded last frames."""
+    encoded last frames, and "dist_all" [B, C, NUM_BLOCKS], every block's distance to the pad midpoint at step H."""
     renderer = runner.renderer
 
     def one(encoder, models, state, u, c):  # u [C, H, 7]
@@ -114,13 +114,14 @@ def make_executor(env, runner: mpc.Runner, keep_last: bool = False, latents: boo
             last, (own, other) = jax.lax.scan(body, state, chunk)
             obj = env.object_state(last)
             dist = jnp.linalg.norm(obj.block_pos[spec[1]] - obj.pad_mid)
-            return last, own.any(), other.any(), dist, tasks.held(obj, spec[1])
+            extra = (jnp.linalg.norm(obj.block_pos - obj.pad_mid[None], axis=-1),) if latents else ()  # [NUM_BLOCKS]
+            return (last, own.any(), other.any(), dist, tasks.held(obj, spec[1])) + extra
 
-        last, own, other, dist, held = jax.vmap(run)(u)
+        last, own, other, dist, held, *dist_all = jax.vmap(run)(u)
         z = encoder.encode_batch(jax.vmap(renderer.render)(last))  # [C, N, D]
         true = jax.vmap(lambda zz: models.terminal(models.params, zz, c))(z).astype(jnp.float32)
         res = {"score_true": true, "own_success": own, "other_success": other, "dist": dist, "held": held,
-               **({"z": z} if latents else {})}
+               **({"z": z, "dist_all": dist_all[0]} if latents else {})}
         return (res, last) if keep_last else res
 
     return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0)))

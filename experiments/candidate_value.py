@@ -30,10 +30,14 @@ Steps:
 
    with c the state's own instruction in a train phrasing, z the imagined z_hat_H (and, with ``--real``, also the
    real z_true of the same candidates as further sets), V0 the checkpoint's value (distillation keeps what it said
-   on success and near-miss states);
+   on success and near-miss states). ``--instr-weight w`` adds w x -log sigmoid(V(z, c_near) - V(z, c_far)) over one
+   candidate's end latent and two blocks' pick instructions, the block nearer the pads winning (by more than the
+   margin): the ranking above only ever scores the state's own instruction, so without these pairs nothing keeps the
+   value telling the blocks' instructions apart away from success;
 4. scored before and after on fresh scenes (seed + 1, held-out paraphrases, the same starts and rounds, the round-2
    states chosen by the checkpoint's value for both): per state rho(imagined score, -d_eff), the chosen candidate's
-   distance and success against a random one of the K and the best of the K (``candidate_fidelity.per_state``);
+   distance and success against a random one of the K and the best of the K (``candidate_fidelity.per_state``), and
+   over every candidate the share of block pairs whose nearer block's pick instruction scores higher;
 5. the fine-tuned value saved (``--work``/value) with an agent dir (``--work``/agent/pick: the checkpoint's encoder,
    world model and prior, this value) for ``experiments.closed_loop``.
 
@@ -55,7 +59,45 @@ from experiments import common
 from experiments import oracle_value as ov
 from experiments.common import markdown_head, provenance, write_json_and_markdown
 
-ROUND_KEYS = ("z_hat", "z_true", "dist", "own_success", "other_success", "held", "imag")
+ROUND_KEYS = ("z_hat", "z_true", "dist", "dist_all", "own_success", "other_success", "held", "imag")
+
+
+def block_pick_rows() -> np.ndarray:
+    """-> int [NUM_BLOCKS]: the ALL_SPECS row of "pick block b", for each block b."""
+    from envs import scene, tasks
+
+    return np.array([int(np.nonzero((tasks.ALL_SPECS == (tasks.TASK_IDS["pick"], b, 0)).all(1))[0][0])
+                     for b in range(scene.NUM_BLOCKS)])
+
+
+def instr_pair_sampler(z: np.ndarray, dist_all: np.ndarray, rows: np.ndarray, margin: float):
+    """The instruction pairs of ``approach_value.finetune``'s ``instr_pairs``: in one candidate's end latent, "pick
+    the block nearer the pads" beats "pick the other one". z [n, M, N, D], dist_all [n, M, NB] (each block's distance
+    to the pads), rows [n, NB] (text rows of each block's pick instruction) -> fn(rng, batch) drawing a state, a
+    candidate and two different blocks; the pair's weight is 1 where their distances differ by more than margin."""
+    n, M, NB = dist_all.shape
+
+    def draw(rng: np.random.Generator, batch: int) -> dict:
+        i, k = rng.integers(n, size=batch), rng.integers(M, size=batch)
+        a = rng.integers(NB, size=batch)
+        b = (a + 1 + rng.integers(NB - 1, size=batch)) % NB  # another block
+        da, db = dist_all[i, k, a], dist_all[i, k, b]
+        near, far = np.where(da <= db, a, b), np.where(da <= db, b, a)
+        return {"z_i": z[i, k], "pos": rows[i, near], "neg": rows[i, far],
+                "w_i": (np.abs(da - db) > margin).astype(np.float32)}
+
+    return draw
+
+
+def nearer_block_first(scores: np.ndarray, dist_all: np.ndarray, margin: float) -> dict:
+    """scores, dist_all [n, M, NB] (V of each candidate under each block's pick instruction; each block's distance to
+    the pads) -> the share of block pairs more than margin apart in which the nearer block's instruction scores
+    higher (ties half), and the number of pairs."""
+    NB = dist_all.shape[-1]
+    a, b = np.nonzero(~np.eye(NB, dtype=bool))
+    w = dist_all[..., a] + margin < dist_all[..., b]  # [n, M, P]: block a nearer
+    ds = (scores[..., a] - scores[..., b])[w]
+    return {"accuracy": float(np.mean((ds > 0) + 0.5 * (ds == 0))) if ds.size else None, "pairs": int(w.sum())}
 
 
 def effective_distance(dist: np.ndarray, own_success: np.ndarray, bonus: float) -> np.ndarray:
@@ -81,6 +123,19 @@ def own_scores(params, vcfg, z: np.ndarray, c: np.ndarray, chunk: int = 256) -> 
 _OWN: dict = {}
 
 
+def block_scores(params, vcfg, z: np.ndarray, block_rows: np.ndarray, vecs: np.ndarray) -> np.ndarray:
+    """z [n, M, N, D], block_rows [n, NB] -> [n, M, NB]: every candidate under every block's pick instruction."""
+    return np.stack([own_scores(params, vcfg, z, vecs[block_rows[:, b]]) for b in range(block_rows.shape[1])], -1)
+
+
+def scored(params, vcfg, test: dict, vecs: np.ndarray, K: int, bonus: float, margin: float) -> dict:
+    """``fidelity`` of the value on the test candidates plus "nearer_block_first" (``nearer_block_first``)."""
+    res = fidelity(own_scores(params, vcfg, test["z_hat"], vecs[test["text_row"]]), test, K, bonus)
+    res["nearer_block_first"] = nearer_block_first(block_scores(params, vcfg, test["z_hat"], test["block_rows"], vecs),
+                                                   test["dist_all"], margin)
+    return res
+
+
 def pad_to(n: int, chunk: int) -> np.ndarray:
     """-> int [ceil(n / chunk) * chunk]: 0 .. n-1, then the last index repeated (padding rows are dropped later)."""
     m = -(-n // chunk) * chunk
@@ -98,7 +153,8 @@ def collect(env, agent, progs: tuple, *, scenes: int, starts: list[int], rounds:
             tx: ov.Texts, language_split: str, log=print) -> dict:
     """Steps 1 and 2 of the module docstring -> numpy dict over the n = rounds * len(starts) * scenes states:
     z_hat, z_true [n, K+1, N, D]; dist, own_success, other_success, held, imag (the checkpoint's imagined score)
-    [n, K+1]; text_row [n] (own instruction, ``language_split`` phrasing), cols [n, 16, 2], round, start, scene [n].
+    [n, K+1]; dist_all [n, K+1, NUM_BLOCKS]; text_row [n] (own instruction, ``language_split`` phrasing), block_rows
+    [n, NUM_BLOCKS] (each block's pick instruction, same phrasing draw), cols [n, 16, 2], round, start, scene [n].
     progs: ``programs(env, runner, K)``."""
     import jax
     import jax.numpy as jnp
@@ -117,7 +173,8 @@ def collect(env, agent, progs: tuple, *, scenes: int, starts: list[int], rounds:
     if (own < 0).any():
         raise ValueError("a start state's instruction is not a scene instruction")
     rng = np.random.default_rng(seed)
-    text_row = tx.index(cols, language_split, rng)[np.arange(len(own)), own]  # [B]
+    rows16 = tx.index(cols, language_split, rng)  # [B, 16]
+    text_row, block_rows = rows16[np.arange(len(own)), own], rows16[:, block_pick_rows()]  # [B], [B, NUM_BLOCKS]
     c = jnp.asarray(tx.vecs[text_row])  # [B, text_dim]
     propose, execute = progs
     take = jax.jit(lambda tree, i: jax.tree_util.tree_map(lambda x: x[jnp.arange(len(i)), i], tree))  # [b, C] -> [b]
@@ -137,6 +194,7 @@ def collect(env, agent, progs: tuple, *, scenes: int, starts: list[int], rounds:
             chosen = jnp.argmax(imag[:, :K], axis=1)  # [chunk]: what select picks under the checkpoint's value
             nxt.append(take(last, chosen))
             for k, v in (("z_hat", z_hat), ("z_true", ex["z"]), ("dist", ex["dist"]), ("imag", imag),
+                         ("dist_all", ex["dist_all"]),
                          ("own_success", ex["own_success"]), ("other_success", ex["other_success"]),
                          ("held", ex["held"])):
                 res[k].append(np.asarray(jax.device_get(v)))
@@ -149,8 +207,9 @@ def collect(env, agent, progs: tuple, *, scenes: int, starts: list[int], rounds:
     if not all(np.isfinite(data[k]).all() for k in ("z_hat", "z_true", "dist", "imag")):
         raise FloatingPointError("non-finite latents, distances or scores in the collected candidates")
     R = rounds
-    return dict(data, text_row=np.tile(text_row, R), cols=np.tile(cols, (R, 1, 1)), own=np.tile(own, R),
-                round=np.repeat(np.arange(1, R + 1), B), start=np.tile(start, R), scene=np.tile(scene, R))
+    return dict(data, text_row=np.tile(text_row, R), block_rows=np.tile(block_rows, (R, 1)),
+                cols=np.tile(cols, (R, 1, 1)), own=np.tile(own, R), round=np.repeat(np.arange(1, R + 1), B),
+                start=np.tile(start, R), scene=np.tile(scene, R))
 
 
 def fidelity(imag: np.ndarray, data: dict, K: int, bonus: float) -> dict:
@@ -187,20 +246,25 @@ def markdown(res: dict) -> str:
               f"states, K = {res['K']} prior samples + 1 more chunk each, every chunk run in MJX. Test: "
               f"{res['test_scenes']} fresh scenes (seed + 1), held-out paraphrases. {res['steps']} steps, rank weight "
               f"{res['rank_weight']}, margin {res['margin']} m, success bonus {res['success_bonus']} m, real latents "
-              f"{'too' if res['real'] else 'no'}. rho: Spearman over the K samples of the imagined score with -d_eff, "
+              f"{'too' if res['real'] else 'no'}, instruction-pair weight {res.get('instr_weight', 0.0)}. Nearer "
+              "block first: over every candidate, the share of block pairs whose nearer block's pick instruction scores "
+              "higher. rho: Spearman over the K samples of the imagined score with -d_eff, "
               "mean over states; dist: named block to pads after H steps (m); chosen = argmax imagined score.", "",
               "| value | test states | rho(imagined, progress) | chosen dist / random of K / best of K | success: "
-              "chosen / random of K / any of K | held: chosen / random |", "|---|---|---|---|---|---|"]
+              "chosen / random of K / any of K | held: chosen / random | nearer block first |",
+              "|---|---|---|---|---|---|---|"]
 
     def f(x, d=3):
         return "-" if x is None else f"{x:.{d}f}"
 
     for name, key in (("checkpoint's", "before"), ("fine-tuned", "after")):
+        near = res[key].get("nearer_block_first", {}).get("accuracy")
         for part, s in [("all", res[key]["overall"])] + [(f"round {r}", v) for r, v in res[key]["by_round"].items()]:
             lines.append(f"| {name} | {part} ({s['states']}) | {f(s['rho_imagined_progress_eff'], 2)} | "
                          f"{f(s['chosen_dist'])} / {f(s['mean_of_K_dist'])} / {f(s['best_by_dist_dist'])} | "
                          f"{f(s['chosen_own_success'], 2)} / {f(s['mean_of_K_own_success'], 2)} / "
-                         f"{f(s['any_of_K_own_success'], 2)} | {f(s['chosen_held'], 2)} / {f(s['mean_of_K_held'], 2)} |")
+                         f"{f(s['any_of_K_own_success'], 2)} | {f(s['chosen_held'], 2)} / {f(s['mean_of_K_held'], 2)} | "
+                         f"{f(near) if part == 'all' else ''} |")
     return "\n".join(lines) + "\n"
 
 
@@ -232,6 +296,9 @@ def main(argv=None) -> int:
     ap.add_argument("--margin", type=float, default=0.01, help="m: pairs closer in d_eff than this are not ranked")
     ap.add_argument("--success-bonus", type=float, default=1.0, help="m subtracted from a succeeding chunk's distance")
     ap.add_argument("--real", action="store_true", help="also rank the real end-frame latents of the candidates")
+    ap.add_argument("--instr-weight", type=float, default=0.0,
+                    help="weight of the instruction pairs: in a candidate's end latent, the pick instruction of the "
+                         "block nearer the pads beats another block's (0: off)")
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--text-table", default=None)
@@ -244,9 +311,9 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if min(a.scenes, a.test_scenes, a.rounds, a.chunk, a.mode_scenes, a.steps, a.batch) < 1 or a.K < 2 \
-            or a.margin < 0 or a.success_bonus < 0:
-        print("error: --K needs >= 2; the counts, --rounds, --chunk, --steps and --batch >= 1; --margin and "
-              "--success-bonus >= 0", file=sys.stderr)
+            or a.margin < 0 or a.success_bonus < 0 or not a.instr_weight >= 0:
+        print("error: --K needs >= 2; the counts, --rounds, --chunk, --steps and --batch >= 1; --margin, "
+              "--success-bonus and --instr-weight >= 0", file=sys.stderr)
         return 2
     import envs
     from envs import synth
@@ -274,8 +341,7 @@ def main(argv=None) -> int:
     test = collect(env, agent, progs, scenes=a.test_scenes, seed=a.seed + 1, language_split="heldout_paraphrase",
                    **kw)
     t_collect = time.time() - t_start
-    c_test = tx.vecs[test["text_row"]]
-    before = fidelity(own_scores(v_params, vcfg, test["z_hat"], c_test), test, K, a.success_bonus)
+    before = scored(v_params, vcfg, test, tx.vecs, K, a.success_bonus, a.margin)
     print(f"[candidate_value] the checkpoint's value on the test states: {before['overall']}", flush=True)
 
     camera = checkpoint_camera(man)
@@ -285,15 +351,18 @@ def main(argv=None) -> int:
     print(f"[candidate_value] encoding {a.mode_scenes} synthetic mode scenes for the distillation term", flush=True)
     z_mode = evaluate._encode_all(enc_params, ecfg, mode["image"])
     d_fit = effective_distance(fit["dist"], fit["own_success"], a.success_bonus)
-    z_fit, d_sets, rows = fit["z_hat"], d_fit, fit["text_row"]
+    z_fit, d_sets, rows, d_all, b_rows = fit["z_hat"], d_fit, fit["text_row"], fit["dist_all"], fit["block_rows"]
     if a.real:
         z_fit = np.concatenate([z_fit, fit["z_true"]])
         d_sets, rows = np.concatenate([d_fit, d_fit]), np.concatenate([rows, rows])
+        d_all, b_rows = np.concatenate([d_all, d_all]), np.concatenate([b_rows, b_rows])
+    pairs = instr_pair_sampler(z_fit, d_all, b_rows, a.margin) if a.instr_weight > 0 else None
     params, last = av.finetune(v_params, vcfg, z_fit, d_sets, rows, z_mode, ov.instruction_colors(mode), tx,
                                steps=a.steps, batch=a.batch, rank_weight=a.rank_weight, margin=a.margin, lr=a.lr,
                                seed=a.seed, log=lambda m: print(m.replace("approach_value", "candidate_value"),
-                                                                flush=True))
-    after = fidelity(own_scores(params, vcfg, test["z_hat"], c_test), test, K, a.success_bonus)
+                                                                flush=True), instr_pairs=pairs,
+                               instr_weight=a.instr_weight)
+    after = scored(params, vcfg, test, tx.vecs, K, a.success_bonus, a.margin)
     print(f"[candidate_value] fine-tuned: {after['overall']}", flush=True)
     work = Path(a.work)
     metrics = {"steps_done": a.steps, **last, "rho_after": after["overall"]["rho_imagined_progress_eff"]}
@@ -306,7 +375,8 @@ def main(argv=None) -> int:
            "test_scenes": a.test_scenes, "starts": starts, "rounds": a.rounds, "K": K, "H": agent.H,
            "fit_states": int(len(fit["dist"])), "test_states": int(len(test["dist"])), "mode_scenes": a.mode_scenes,
            "steps": a.steps, "batch": a.batch, "rank_weight": a.rank_weight, "margin": a.margin,
-           "success_bonus": a.success_bonus, "real": a.real, "lr": a.lr, "seed": a.seed, "agent_dir": str(agent_dir),
+           "success_bonus": a.success_bonus, "real": a.real, "instr_weight": a.instr_weight, "lr": a.lr,
+           "seed": a.seed, "agent_dir": str(agent_dir),
            "fit_labels": {"mean_dist_K": float(fit["dist"][:, :K].mean()),
                           "own_success_K": float(fit["own_success"][:, :K].mean()),
                           "ranked_pairs_per_state": float(av.pair_weights(d_fit, a.margin).sum(1).mean())},
