@@ -4,8 +4,8 @@
 # value over BASE_SEEDS (a baseline on the same card; default 1, empty for none). The fine-tuned value stage is packed into $OUT.
 # Usage (GPU machine, repo root): JVF_GIT_REV=<HEAD> bash experiments/gpu_candidate_value.sh
 #   SCENES, TEST_SCENES, STARTS, ROUNDS, STEPS, BATCH, EXTRA (more candidate_value flags, e.g. "--real
-#   --instr-weight 1" for the instruction pairs); CV_S, CL_S (step limits). A cold compilation cache needs CV_S of
-#   about 520 s (call 1 of gpu_h100_2026-12-22_session36.md) and a first closed loop of about 200 s.
+#   --instr-weight 1" for the instruction pairs); CV_S, CL_S (step limits). With a cold compilation cache allow CV_S of
+#   about 540 s (calls 1 and 2 of gpu_h100_2026-12-22_session36.md) and about 200 s for the first closed loop.
 # Before the first call: ../shared/tools/device-wheels.sh && python -m experiments.slim_device_wheels (fits 64 MiB).
 set -u
 TAG=gpu_candidate_value
