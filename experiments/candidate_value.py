@@ -15,7 +15,7 @@ in MJX.
 Steps:
 1. start states. Round 1: ``--scenes`` fresh pick scenes, the nominal scripted expert run ``t0`` steps into each for
    every ``t0`` in ``--starts`` (``candidate_fidelity.expert_prefix``). Round r > 1: from every round r - 1 state,
-   the real state that the candidate the *current* value chose (argmax of the imagined score over the K prior
+   the real state that the candidate the checkpoint's value chose (argmax of the imagined score over the K prior
    samples) reached after its H steps, so later rounds hold the off-expert states select's own choices lead to;
 2. at every state, as ``jvf.planners.select`` does: the frame encoded, K flow-prior samples, each rolled out by the
    world model to z_hat_H; plus one more chunk, the expert's next H actions from the round-1 state (in later rounds
@@ -32,8 +32,9 @@ Steps:
    real z_true of the same candidates as further sets), V0 the checkpoint's value (distillation keeps what it said
    on success and near-miss states). ``--instr-weight w`` adds w x -log sigmoid(V(z, c_near) - V(z, c_far)) over one
    candidate's end latent and two blocks' pick instructions, the block nearer the pads winning (by more than the
-   margin): the ranking above only ever scores the state's own instruction, so without these pairs nothing keeps the
-   value telling the blocks' instructions apart away from success;
+   margin; the raw distance, without the success bonus: a lifted block is the one nearest the pads): the ranking above
+   only ever scores the state's own instruction, so without these pairs nothing keeps the value telling the blocks'
+   instructions apart away from success;
 4. scored before and after on fresh scenes (seed + 1, held-out paraphrases, the same starts and rounds, the round-2
    states chosen by the checkpoint's value for both): per state rho(imagined score, -d_eff), the chosen candidate's
    distance and success against a random one of the K and the best of the K (``candidate_fidelity.per_state``), and
@@ -41,8 +42,9 @@ Steps:
 5. the fine-tuned value saved (``--work``/value) with an agent dir (``--work``/agent/pick: the checkpoint's encoder,
    world model and prior, this value) for ``experiments.closed_loop``.
 
-Compiles four programs (expert prefix, proposals, execution, the synthetic-scene generator) plus the encoder, scorer
-and train step. States are processed in chunks of ``--chunk`` (one compiled shape; the last chunk is padded).
+Compiles four programs (expert prefix, proposals, execution, the synthetic-scene generator) plus small ones (the
+gather of the chosen end states, the encoder, the scorer, the train step). States are processed in chunks of
+``--chunk`` (one compiled shape; the last chunk is padded).
 """
 from __future__ import annotations
 
@@ -204,7 +206,7 @@ def collect(env, agent, progs: tuple, *, scenes: int, starts: list[int], rounds:
         s = {k: float(np.mean(out[k][-1][:, :K])) for k in ("dist", "own_success", "held")}
         log(f"[candidate_value] round {r + 1}: mean over the K samples {s} ({time.time() - t_round:.0f} s)")
     data = {k: np.concatenate(v) for k, v in out.items()}
-    if not all(np.isfinite(data[k]).all() for k in ("z_hat", "z_true", "dist", "imag")):
+    if not all(np.isfinite(data[k]).all() for k in ("z_hat", "z_true", "dist", "dist_all", "imag")):
         raise FloatingPointError("non-finite latents, distances or scores in the collected candidates")
     R = rounds
     return dict(data, text_row=np.tile(text_row, R), block_rows=np.tile(block_rows, (R, 1)),
@@ -247,8 +249,9 @@ def markdown(res: dict) -> str:
               f"{res['test_scenes']} fresh scenes (seed + 1), held-out paraphrases. {res['steps']} steps, rank weight "
               f"{res['rank_weight']}, margin {res['margin']} m, success bonus {res['success_bonus']} m, real latents "
               f"{'too' if res['real'] else 'no'}, instruction-pair weight {res.get('instr_weight', 0.0)}. Nearer "
-              "block first: over every candidate, the share of block pairs whose nearer block's pick instruction scores "
-              "higher. rho: Spearman over the K samples of the imagined score with -d_eff, "
+              "block first: over every candidate's imagined end latent, the share of block pairs whose distances to the "
+              "pads differ by more than the margin in which the nearer block's pick instruction scores higher. "
+              "rho: Spearman over the K samples of the imagined score with -d_eff, "
               "mean over states; dist: named block to pads after H steps (m); chosen = argmax imagined score.", "",
               "| value | test states | rho(imagined, progress) | chosen dist / random of K / best of K | success: "
               "chosen / random of K / any of K | held: chosen / random | nearer block first |",
@@ -258,13 +261,14 @@ def markdown(res: dict) -> str:
         return "-" if x is None else f"{x:.{d}f}"
 
     for name, key in (("checkpoint's", "before"), ("fine-tuned", "after")):
-        near = res[key].get("nearer_block_first", {}).get("accuracy")
+        nb = res[key].get("nearer_block_first", {})
+        near = f"{f(nb.get('accuracy'))} ({nb.get('pairs')} pairs)" if nb else "-"
         for part, s in [("all", res[key]["overall"])] + [(f"round {r}", v) for r, v in res[key]["by_round"].items()]:
             lines.append(f"| {name} | {part} ({s['states']}) | {f(s['rho_imagined_progress_eff'], 2)} | "
                          f"{f(s['chosen_dist'])} / {f(s['mean_of_K_dist'])} / {f(s['best_by_dist_dist'])} | "
                          f"{f(s['chosen_own_success'], 2)} / {f(s['mean_of_K_own_success'], 2)} / "
                          f"{f(s['any_of_K_own_success'], 2)} | {f(s['chosen_held'], 2)} / {f(s['mean_of_K_held'], 2)} | "
-                         f"{f(near) if part == 'all' else ''} |")
+                         f"{near if part == 'all' else ''} |")
     return "\n".join(lines) + "\n"
 
 

@@ -61,7 +61,8 @@ def test_fidelity_reports_what_select_would_choose_against_a_random_and_the_best
     assert res["overall"]["states"] == 2 and res["by_start"]["0"]["states"] == 1  # by_start: round 1 only
 
 
-@pytest.mark.parametrize("argv", [["--starts", "x"], ["--K", "1"], ["--rounds", "0"], ["--margin", "-0.1"]])
+@pytest.mark.parametrize("argv", [["--starts", "x"], ["--K", "1"], ["--rounds", "0"], ["--margin", "-0.1"],
+                                  ["--instr-weight", "-1"], ["--instr-weight", "nan"]])
 def test_bad_arguments_exit_2_before_loading_anything(argv, tmp_path, capsys):
     assert cv.main(["--ckpt", str(tmp_path / "none"), "--work", str(tmp_path / "w"), "--out",
                     str(tmp_path / "o.json"), *argv]) == 2
