@@ -107,34 +107,20 @@ def effective_distance(dist: np.ndarray, own_success: np.ndarray, bonus: float) 
     return np.asarray(dist, np.float32) - bonus * np.asarray(own_success, np.float32)
 
 
-def own_scores(params, vcfg, z: np.ndarray, c: np.ndarray, chunk: int = 256) -> np.ndarray:
-    """z [n, M, N, D], c [n, text_dim] -> [n, M] ensemble-mean V logits of each candidate under its state's text."""
-    import jax
-    import jax.numpy as jnp
-
-    from jvf import value as value_mod
-
-    f = _OWN.get(vcfg)
-    if f is None:
-        f = _OWN[vcfg] = jax.jit(jax.vmap(lambda p, zs, cc: jax.vmap(lambda zz: value_mod.score(p, vcfg, zz, cc))(zs),
-                                          in_axes=(None, 0, 0)))
-    return np.concatenate([np.asarray(f(params, jnp.asarray(z[i:i + chunk]), jnp.asarray(c[i:i + chunk])),
-                                      np.float32) for i in range(0, len(z), chunk)])
-
-
-_OWN: dict = {}
-
-
-def block_scores(params, vcfg, z: np.ndarray, block_rows: np.ndarray, vecs: np.ndarray) -> np.ndarray:
-    """z [n, M, N, D], block_rows [n, NB] -> [n, M, NB]: every candidate under every block's pick instruction."""
-    return np.stack([own_scores(params, vcfg, z, vecs[block_rows[:, b]]) for b in range(block_rows.shape[1])], -1)
+def candidate_scores(params, vcfg, z: np.ndarray, rows: np.ndarray, vecs: np.ndarray) -> np.ndarray:
+    """z [n, M, N, D], rows [n, J] text rows of vecs -> [n, M, J]: every candidate of a state under each of the
+    state's J texts (``oracle_value.score_all``: ensemble-mean V logits, as select scores)."""
+    n, M = z.shape[:2]
+    flat = ov.score_all(params, vcfg, z.reshape((n * M,) + z.shape[2:]), np.repeat(rows, M, axis=0), vecs)
+    return flat.reshape(n, M, rows.shape[1])
 
 
 def scored(params, vcfg, test: dict, vecs: np.ndarray, K: int, bonus: float, margin: float) -> dict:
     """``fidelity`` of the value on the test candidates plus "nearer_block_first" (``nearer_block_first``)."""
-    res = fidelity(own_scores(params, vcfg, test["z_hat"], vecs[test["text_row"]]), test, K, bonus)
-    res["nearer_block_first"] = nearer_block_first(block_scores(params, vcfg, test["z_hat"], test["block_rows"], vecs),
-                                                   test["dist_all"], margin)
+    s = candidate_scores(params, vcfg, test["z_hat"], np.concatenate([test["text_row"][:, None], test["block_rows"]],
+                                                                     1), vecs)  # [n, M, 1 + NB]: own, then blocks
+    res = fidelity(s[..., 0], test, K, bonus)
+    res["nearer_block_first"] = nearer_block_first(s[..., 1:], test["dist_all"], margin)
     return res
 
 
