@@ -32,8 +32,16 @@ demo: $(STAMP)
 
 bench: bench-env bench-data bench-wm bench-prior bench-plan bench-value
 
+# RECIPE=shipped: the data and training arguments that made checkpoints/$(ENV)/ (recorded in its manifest; python -m
+# jvf.recipe prints them), e.g. `make train-all ENV=pick RECIPE=shipped`. They follow the Makefile's own, so the
+# recipe's --config wins over CONFIG. The new checkpoint goes to reproduced/$(ENV)/, never over the shipped one.
+RECIPE  ?=
+ifneq ($(filter-out shipped,$(RECIPE)),)
+$(error RECIPE=$(RECIPE): the only recipe is RECIPE=shipped)
+endif
+recipe = $(if $(RECIPE),jvf_recipe=$$($(PYTHON) -m jvf.recipe $(ENV) --what $(1)) || exit 2;)
 DATA_DIR ?= data/$(ENV)
-CKPT_DIR ?= checkpoints/$(ENV)
+CKPT_DIR ?= $(if $(RECIPE),reproduced,checkpoints)/$(ENV)
 # CONFIG=tiny trains on 16 px frames in seconds (CPU tests); CONFIG=default on 64 px frames (one GPU, minutes).
 IMAGE_SIZE := $(if $(filter tiny,$(CONFIG)),16,64)
 # BUDGET=encoder=300,world_model=540 caps a stage's training time in s (compilation excluded); a cut stage is final.
@@ -52,19 +60,20 @@ data: $(STAMP)
 	$(PYTHON) -m jvf.data generate --env $(ENV) --episodes $(EPISODES) --out $(DATA_DIR) --image-size $(IMAGE_SIZE)
 
 $(DATA_DIR)/manifest.json: | $(STAMP)
-	$(PYTHON) -m jvf.data generate --env $(ENV) --episodes $(EPISODES) --out $(DATA_DIR) --image-size $(IMAGE_SIZE)
+	$(call recipe,data) $(PYTHON) -m jvf.data generate --env $(ENV) --episodes $(EPISODES) --out $(DATA_DIR) \
+		--image-size $(IMAGE_SIZE) $$jvf_recipe
 
 train-world-model: $(DATA_DIR)/manifest.json
-	$(TRAIN) --stages encoder,world_model
+	$(call recipe,train) $(TRAIN) --stages encoder,world_model $$jvf_recipe
 
 train-prior: $(DATA_DIR)/manifest.json
-	$(TRAIN) --stages encoder,prior
+	$(call recipe,train) $(TRAIN) --stages encoder,prior $$jvf_recipe
 
 train-value: $(DATA_DIR)/manifest.json
-	$(TRAIN) --stages encoder,world_model,value
+	$(call recipe,train) $(TRAIN) --stages encoder,world_model,value $$jvf_recipe
 
 train-all: $(DATA_DIR)/manifest.json
-	$(TRAIN) --stages encoder,world_model,prior,value
+	$(call recipe,train) $(TRAIN) --stages encoder,world_model,prior,value $$jvf_recipe
 
 eval-offline: $(STAMP)
 	$(PYTHON) -m jvf.evaluate --ckpt $(CKPT_DIR) --data $(DATA_DIR) --out experiments/results/offline_$(ENV).json --update-manifest

@@ -1,0 +1,103 @@
+"""jvf.recipe: the data and training arguments of each shipped checkpoint, read back from its manifest, and the
+refusals (unknown env, unreadable manifest, stages trained by different commands, arguments that would train other
+configs). No jit: only argument parsing and config comparison."""
+from __future__ import annotations
+
+import json
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from jvf import data, pipeline, recipe
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = sorted(p.parent.name for p in (ROOT / "checkpoints").glob("*/manifest.json"))
+
+
+@pytest.mark.parametrize("env", SHIPPED)
+def test_every_shipped_recipe_rebuilds_its_configs_and_its_data_config(env):
+    man = recipe.read_manifest(env)
+    args = recipe.train_args(man)
+    assert not {"--env", "--data", "--out", "--text-table", "--pause-after", "--no-progress"} & set(args), args
+    ns = pipeline.parser().parse_args(["--env", env, "--data", "d", "--out", "o", *args])
+    assert ns.config == man["config"]
+    assert pipeline.config_mismatch(man["configs"], pipeline.config_from_args(ns)) == []
+    dargs = recipe.data_args(man)
+    dn = data._parser().parse_args(["generate", "--env", env, "--out", "o", *dargs])
+    for f in ("episodes", "batch", "seed", "camera", "shard_episodes", "split"):
+        assert getattr(dn, f) == man["data_config"][f], f
+
+
+def test_pick_recipe_is_the_width_256_pipeline():
+    args = recipe.train_args(recipe.read_manifest("pick"))
+    assert args[args.index("--config") + 1] == "small_w256" and "--wm-residual" in args
+
+
+def test_strip_drops_run_local_options_in_both_spellings():
+    argv = ["--config", "small", "--out=x", "--data", "d", "--no-progress", "--pause-after", "220", "--wm-residual",
+            "--text-table=t.npz", "--value-steps", "6000"]
+    assert recipe._strip(argv, recipe._DROP_TRAIN) == ["--config", "small", "--wm-residual", "--value-steps", "6000"]
+
+
+def _copy(tmp_path, env="pick"):
+    d = tmp_path / env
+    d.mkdir(parents=True)
+    shutil.copy(ROOT / "checkpoints" / env / "manifest.json", d / "manifest.json")
+    return d / "manifest.json"
+
+
+def _main(*argv):
+    return subprocess.run([sys.executable, "-m", "jvf.recipe", *argv], capture_output=True, text=True, cwd=ROOT)
+
+
+def test_cli_prints_the_recipe_and_refuses_bad_input(tmp_path):
+    ok = _main("pick", "--what", "train")
+    assert ok.returncode == 0 and shlex.split(ok.stdout) == recipe.train_args(recipe.read_manifest("pick"))
+    bad = _main("nope")
+    assert bad.returncode == 2 and "no shipped checkpoint for env 'nope'" in bad.stderr and bad.stdout == ""
+    assert _main("../pick").returncode == 2
+    p = _copy(tmp_path)
+    p.write_text(p.read_text()[:100])  # cut short
+    cut = _main("pick", "--checkpoints", str(tmp_path))
+    assert cut.returncode == 2 and "not readable JSON" in cut.stderr
+
+
+def test_refuses_a_recipe_that_would_train_something_else(tmp_path):
+    man = json.loads(_copy(tmp_path).read_text())
+    two = json.loads(json.dumps(man))
+    two["stages"]["value"]["command"] += " --value-steps 7"
+    with pytest.raises(recipe.RecipeError, match="2 different commands"):
+        recipe.train_args(two)
+    other = json.loads(json.dumps(man))
+    other["configs"]["fields"]["color_augment"] = 0.0  # the stored config no longer matches the command
+    with pytest.raises(recipe.RecipeError, match="color_augment"):
+        recipe.train_args(other)
+    dat = json.loads(json.dumps(man))
+    dat["data_config"]["episodes"] = 7
+    with pytest.raises(recipe.RecipeError, match="episodes"):
+        recipe.data_args(dat)
+    with pytest.raises(recipe.RecipeError, match="no jvf.data generate"):
+        recipe.data_args({**man, "data_command": ["rm", "-rf", "/"]})
+    with pytest.raises(recipe.RecipeError, match="not the manifest of env"):
+        p = _copy(tmp_path / "x", "place")
+        (tmp_path / "x" / "pick").mkdir()
+        shutil.copy(p, tmp_path / "x" / "pick" / "manifest.json")
+        recipe.read_manifest("pick", tmp_path / "x")
+
+
+def test_make_train_all_with_the_shipped_recipe_reads_it_and_never_writes_over_the_shipped_checkpoint():
+    def dry(*args):
+        return subprocess.run(["make", "-n", "train-all", "ENV=pick", "DATA_DIR=/tmp/none", *args],
+                              capture_output=True, text=True, cwd=ROOT)
+    r = dry("RECIPE=shipped")
+    assert r.returncode == 0, r.stderr
+    line = [s for s in r.stdout.splitlines() if "jvf.pipeline" in s][-1]
+    assert "jvf.recipe pick --what train) || exit 2;" in line and "--out reproduced/pick" in line
+    plain = [s for s in dry().stdout.splitlines() if "jvf.pipeline" in s][-1]
+    assert "jvf.recipe" not in plain and "--out checkpoints/pick" in plain
+    bad = dry("RECIPE=best")
+    assert bad.returncode != 0 and "the only recipe is RECIPE=shipped" in bad.stderr
