@@ -39,8 +39,11 @@ RECIPE  ?=
 ifneq ($(filter-out shipped,$(RECIPE)),)
 $(error RECIPE=$(RECIPE): the only recipe is RECIPE=shipped)
 endif
-recipe = $(if $(RECIPE),jvf_recipe=$$($(PYTHON) -m jvf.recipe $(ENV) --what $(1)) || exit 2;)
-DATA_DIR ?= data/$(ENV)
+# $(call recipe,train|data[,DIR]) sets $$jvf_recipe or stops the rule (DIR: refuse a dataset made otherwise there);
+# $(recipe_args) appends it.
+recipe = $(if $(RECIPE),jvf_recipe=$$($(PYTHON) -m jvf.recipe $(ENV) --what $(1) $(if $(2),--check-data $(2))) || exit 2;)
+recipe_args = $(if $(RECIPE),$$jvf_recipe)
+DATA_DIR ?= $(if $(RECIPE),reproduced/$(ENV)_data,data/$(ENV))
 CKPT_DIR ?= $(if $(RECIPE),reproduced,checkpoints)/$(ENV)
 # CONFIG=tiny trains on 16 px frames in seconds (CPU tests); CONFIG=default on 64 px frames (one GPU, minutes).
 IMAGE_SIZE := $(if $(filter tiny,$(CONFIG)),16,64)
@@ -57,23 +60,24 @@ synth-scenes: $(STAMP)
 	$(PYTHON) -m envs.synth --env $(ENV) --scenes $(SCENES) --image-size $(IMAGE_SIZE) --out $(SYNTH_FILE)
 
 data: $(STAMP)
-	$(PYTHON) -m jvf.data generate --env $(ENV) --episodes $(EPISODES) --out $(DATA_DIR) --image-size $(IMAGE_SIZE)
+	$(call recipe,data) $(PYTHON) -m jvf.data generate --env $(ENV) --episodes $(EPISODES) --out $(DATA_DIR) \
+		--image-size $(IMAGE_SIZE) $(recipe_args)
 
 $(DATA_DIR)/manifest.json: | $(STAMP)
 	$(call recipe,data) $(PYTHON) -m jvf.data generate --env $(ENV) --episodes $(EPISODES) --out $(DATA_DIR) \
-		--image-size $(IMAGE_SIZE) $$jvf_recipe
+		--image-size $(IMAGE_SIZE) $(recipe_args)
 
 train-world-model: $(DATA_DIR)/manifest.json
-	$(call recipe,train) $(TRAIN) --stages encoder,world_model $$jvf_recipe
+	$(call recipe,train,$(DATA_DIR)) $(TRAIN) --stages encoder,world_model $(recipe_args)
 
 train-prior: $(DATA_DIR)/manifest.json
-	$(call recipe,train) $(TRAIN) --stages encoder,prior $$jvf_recipe
+	$(call recipe,train,$(DATA_DIR)) $(TRAIN) --stages encoder,prior $(recipe_args)
 
 train-value: $(DATA_DIR)/manifest.json
-	$(call recipe,train) $(TRAIN) --stages encoder,world_model,value $$jvf_recipe
+	$(call recipe,train,$(DATA_DIR)) $(TRAIN) --stages encoder,world_model,value $(recipe_args)
 
 train-all: $(DATA_DIR)/manifest.json
-	$(call recipe,train) $(TRAIN) --stages encoder,world_model,prior,value $$jvf_recipe
+	$(call recipe,train,$(DATA_DIR)) $(TRAIN) --stages encoder,world_model,prior,value $(recipe_args)
 
 eval-offline: $(STAMP)
 	$(PYTHON) -m jvf.evaluate --ckpt $(CKPT_DIR) --data $(DATA_DIR) --out experiments/results/offline_$(ENV).json --update-manifest

@@ -9,8 +9,13 @@ for every stage apart from ``--pause-after``) and ``data_command``. What only sa
 reports (``--env``, ``--data``, ``--out``, ``--text-table``, ``--stages``, ``--no-progress``, ``--pause-after``,
 ``--ckpt-every``, ``--log-fraction``, ``--log-dir``, ``--force``) is left out; everything that changes what is trained
 is kept, a ``--budget`` too. The printed training arguments are checked to rebuild exactly the manifest's stored
-configs through ``jvf.pipeline``'s own parser, and the data arguments its ``data_config``, so a recipe that would
-train something else is refused rather than printed.
+configs through ``jvf.pipeline``'s own parser, so a recipe that would train something else is refused rather than
+printed. The data arguments are written out in full from the manifest's ``data_config`` (episodes, split, source,
+expert noise, batch, steps, frame size, camera, seed, shard size), so they depend on no default. ``--check-data DIR``
+also refuses a dataset in DIR whose config differs from that ``data_config``.
+
+Not reproduced exactly: the shipped pick, place and stack checkpoints were trained with the float16 MiniLM table
+(``--text-table``, a run-local path); without one the pipeline embeds the instructions with float32 MiniLM.
 """
 from __future__ import annotations
 
@@ -68,20 +73,28 @@ def train_args(man: dict) -> list[str]:
     from jvf import pipeline
 
     try:
-        commands = {re.sub(r" --pause-after \S+", "", rec["command"]) for rec in man["stages"].values()}
+        stages = {name: rec["command"] for name, rec in man["stages"].items()}
     except (KeyError, TypeError, AttributeError):
         raise RecipeError("the manifest records no stage commands") from None
-    if len(commands) != 1:
-        raise RecipeError(f"the stages were trained by {len(commands)} different commands; no single recipe")
-    argv = shlex.split(commands.pop())
-    if argv[:3] != ["python", "-m", "jvf.pipeline"]:
-        raise RecipeError(f"the stage command is not a jvf.pipeline command: {argv[:3]}")
-    args = _strip(argv[3:], _DROP_TRAIN)
+    per_stage = {}
+    for name, command in stages.items():
+        try:
+            argv = shlex.split(command)
+        except (ValueError, AttributeError):
+            raise RecipeError(f"stage {name}'s recorded command does not split into arguments: {command!r}") from None
+        if argv[:3] != ["python", "-m", "jvf.pipeline"]:
+            raise RecipeError(f"stage {name}'s command is not a jvf.pipeline command: {argv[:3]}")
+        per_stage[name] = tuple(_strip(argv[3:], _DROP_TRAIN))
+    if len(set(per_stage.values())) != 1:
+        raise RecipeError("the stages were trained with different arguments, so there is no single recipe: "
+                          + "; ".join(f"{k}: {shlex.join(v)}" for k, v in per_stage.items()))
+    args = list(next(iter(per_stage.values())))
     try:  # the check: these arguments rebuild the stored configs exactly
         ns = pipeline.parser().parse_args(["--env", man["env"], "--data", "-", "--out", "-", *args])
         cfg = pipeline.config_from_args(ns)
-    except SystemExit:
-        raise RecipeError(f"the recorded arguments no longer parse: {shlex.join(args)}") from None
+    except (SystemExit, ValueError) as e:  # PipelineError is a ValueError
+        why = f" ({e})" if isinstance(e, ValueError) else ""
+        raise RecipeError(f"the recorded arguments no longer train{why}: {shlex.join(args)}") from None
     bad = pipeline.config_mismatch(man.get("configs", {}), cfg)
     if bad:
         raise RecipeError(f"the recorded arguments would train other configs than the manifest's (fields: {bad})")
@@ -95,15 +108,44 @@ def data_args(man: dict) -> list[str]:
     argv = man.get("data_command")
     if not isinstance(argv, list) or argv[:4] != ["python", "-m", "jvf.data", "generate"]:
         raise RecipeError("the manifest records no jvf.data generate command")
-    args = _strip([str(a) for a in argv[4:]], _DROP_DATA)
+    stored = man.get("data_config")
+    if not isinstance(stored, dict) or stored.get("env") != man["env"]:
+        raise RecipeError("the manifest records no data_config of its env")
+    recorded = _strip([str(a) for a in argv[4:]], _DROP_DATA)
     try:
-        ns = data._parser().parse_args(["generate", "--env", man["env"], "--out", "-", *args])
+        ns = data._parser().parse_args(["generate", "--env", man["env"], "--out", "-", *recorded])
     except SystemExit:
-        raise RecipeError(f"the recorded data arguments no longer parse: {shlex.join(args)}") from None
-    stored = man.get("data_config") or {}
+        raise RecipeError(f"the recorded data arguments no longer parse: {shlex.join(recorded)}") from None
     bad = [f for f in _DATA_FIELDS if f in stored and getattr(ns, f) is not None and getattr(ns, f) != stored[f]]
     if bad:
-        raise RecipeError(f"the recorded data arguments differ from the dataset's config (fields: {bad})")
+        raise RecipeError(f"the recorded data command differs from the dataset's config (fields: {bad})")
+    args = []  # every field written out, so nothing is left to a default or to the Makefile's own flags
+    for f in _DATA_FIELDS:
+        if stored.get(f) is not None:
+            args += ["--" + f.replace("_", "-"), str(stored[f])]
+    return args
+
+
+def check_data(man: dict, data_dir: str | Path) -> None:
+    """Refuse a dataset in ``data_dir`` that was not made with the manifest's data config."""
+    path = Path(data_dir) / "manifest.json"
+    try:
+        have = json.loads(path.read_text())["config"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise RecipeError(f"{path} is not a readable dataset manifest ({type(e).__name__}: {e})") from None
+    want = man.get("data_config") or {}
+    bad = [f for f in ("env", *_DATA_FIELDS) if f in want and have.get(f) != want[f]]
+    if bad:
+        raise RecipeError(f"the dataset in {data_dir} was made with another config than the shipped one (fields: "
+                          + ", ".join(f"{f} {have.get(f)!r} != {want[f]!r}" for f in bad)
+                          + "); remove it or pass another DATA_DIR")
+
+
+def _shell_words(args: list[str]) -> list[str]:
+    """The Makefile splits the printed line on spaces without removing quotes: refuse what would need them."""
+    odd = [a for a in args if shlex.quote(a) != a]
+    if odd:
+        raise RecipeError(f"recipe arguments that a shell would need quoted: {odd}")
     return args
 
 
@@ -112,10 +154,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("env")
     ap.add_argument("--what", choices=("train", "data"), default="train")
     ap.add_argument("--checkpoints", default=str(CHECKPOINTS), help="the folder of shipped checkpoints")
+    ap.add_argument("--check-data", default=None, metavar="DIR",
+                    help="also refuse the dataset in DIR unless it was made with the shipped data config")
     args = ap.parse_args(argv)
     try:
         man = read_manifest(args.env, args.checkpoints)
-        out = train_args(man) if args.what == "train" else data_args(man)
+        out = _shell_words(train_args(man) if args.what == "train" else data_args(man))
+        if args.check_data:
+            check_data(man, args.check_data)
     except RecipeError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -28,8 +28,8 @@ def test_every_shipped_recipe_rebuilds_its_configs_and_its_data_config(env):
     assert pipeline.config_mismatch(man["configs"], pipeline.config_from_args(ns)) == []
     dargs = recipe.data_args(man)
     dn = data._parser().parse_args(["generate", "--env", env, "--out", "o", *dargs])
-    for f in ("episodes", "batch", "seed", "camera", "shard_episodes", "split"):
-        assert getattr(dn, f) == man["data_config"][f], f
+    for f in recipe._DATA_FIELDS:  # written out in full: no field is left to a default
+        assert f"--{f.replace('_', '-')}" in dargs and getattr(dn, f) == man["data_config"][f], f
 
 
 def test_pick_recipe_is_the_width_256_pipeline():
@@ -70,8 +70,16 @@ def test_refuses_a_recipe_that_would_train_something_else(tmp_path):
     man = json.loads(_copy(tmp_path).read_text())
     two = json.loads(json.dumps(man))
     two["stages"]["value"]["command"] += " --value-steps 7"
-    with pytest.raises(recipe.RecipeError, match="2 different commands"):
+    with pytest.raises(recipe.RecipeError, match="different arguments.*value: .*--value-steps 7"):
         recipe.train_args(two)
+    local = json.loads(json.dumps(man))  # run-local options may differ between stages
+    local["stages"]["prior"]["command"] += " --ckpt-every 7 --no-progress --pause-after=99"
+    assert recipe.train_args(local) == recipe.train_args(man)
+    renamed = json.loads(json.dumps(man))
+    for rec in renamed["stages"].values():
+        rec["command"] = rec["command"].replace("small_w256", "gone")
+    with pytest.raises(recipe.RecipeError, match="no longer train .*unknown config 'gone'"):
+        recipe.train_args(renamed)
     other = json.loads(json.dumps(man))
     other["configs"]["fields"]["color_augment"] = 0.0  # the stored config no longer matches the command
     with pytest.raises(recipe.RecipeError, match="color_augment"):
@@ -89,15 +97,30 @@ def test_refuses_a_recipe_that_would_train_something_else(tmp_path):
         recipe.read_manifest("pick", tmp_path / "x")
 
 
-def test_make_train_all_with_the_shipped_recipe_reads_it_and_never_writes_over_the_shipped_checkpoint():
-    def dry(*args):
-        return subprocess.run(["make", "-n", "train-all", "ENV=pick", "DATA_DIR=/tmp/none", *args],
-                              capture_output=True, text=True, cwd=ROOT)
-    r = dry("RECIPE=shipped")
+def test_make_train_all_with_the_shipped_recipe_reads_it_and_never_writes_over_the_shipped_checkpoint(tmp_path):
+    def make(*args, dry=True):
+        return subprocess.run(["make", *(["-n"] if dry else []), "train-all", *args], capture_output=True, text=True,
+                              cwd=ROOT)
+    r = make("ENV=pick", "RECIPE=shipped")
     assert r.returncode == 0, r.stderr
     line = [s for s in r.stdout.splitlines() if "jvf.pipeline" in s][-1]
-    assert "jvf.recipe pick --what train) || exit 2;" in line and "--out reproduced/pick" in line
-    plain = [s for s in dry().stdout.splitlines() if "jvf.pipeline" in s][-1]
-    assert "jvf.recipe" not in plain and "--out checkpoints/pick" in plain
-    bad = dry("RECIPE=best")
+    assert "jvf.recipe pick --what train --check-data reproduced/pick_data) || exit 2;" in line
+    assert "--data reproduced/pick_data --out reproduced/pick" in line and line.endswith("$jvf_recipe")
+    plain = [s for s in make("ENV=pick").stdout.splitlines() if "jvf.pipeline" in s][-1]
+    assert "jvf.recipe" not in plain and "--out checkpoints/pick" in plain and "jvf_recipe" not in plain
+    bad = make("ENV=pick", "RECIPE=best")
     assert bad.returncode != 0 and "the only recipe is RECIPE=shipped" in bad.stderr
+    # run for real with TRAIN=echo: the recipe's arguments reach the training command, checked against the dataset
+    man = recipe.read_manifest("pick")
+    good, other = tmp_path / "good", tmp_path / "other"
+    for d, cfg in ((good, man["data_config"]), (other, {**man["data_config"], "seed": 9})):
+        d.mkdir()
+        (d / "manifest.json").write_text(json.dumps({"config": cfg}))
+    ran = make("ENV=pick", "RECIPE=shipped", "TRAIN=echo", f"DATA_DIR={good}", dry=False)
+    assert ran.returncode == 0, ran.stderr
+    assert ran.stdout.split("\n")[-2].split() == ["--stages", "encoder,world_model,prior,value", *recipe.train_args(man)]
+    refused = make("ENV=pick", "RECIPE=shipped", "TRAIN=echo", f"DATA_DIR={other}", dry=False)
+    assert refused.returncode != 0 and "seed 9 != 0" in refused.stderr
+    assert not [s for s in refused.stdout.splitlines() if s.startswith("--stages")]  # make echoes; echo never ran
+    unknown = make("ENV=nope", "RECIPE=shipped", "TRAIN=echo", f"DATA_DIR={good}", dry=False)
+    assert unknown.returncode != 0 and "no shipped checkpoint for env 'nope'" in unknown.stderr
