@@ -50,10 +50,13 @@ IMAGE_SIZE := $(if $(filter tiny,$(CONFIG)),16,64)
 # BUDGET=encoder=300,world_model=540 caps a stage's training time in s (compilation excluded); a cut stage is final.
 # PAUSE_AFTER=580 saves the running stage and exits (code 3) after that many wall seconds; the same command continues.
 # SYNTH=FILE adds a scene file of `make synth-scenes` to the value stage (jvf.pipeline --synth).
+# TEXT_TABLE=.jvf_text/minilm_table.npz embeds the instructions from `make text-table`'s float16 table, as the shipped
+# pick, place and stack checkpoints were trained; without it the pipeline runs MiniLM (float32).
 SCENES  ?= 4096
 SYNTH_FILE ?= data/$(ENV)_synth$(SCENES).npz
 TRAIN := $(PYTHON) -m jvf.pipeline --env $(ENV) --data $(DATA_DIR) --out $(CKPT_DIR) --config $(CONFIG) \
-	$(if $(BUDGET),--budget $(BUDGET)) $(if $(PAUSE_AFTER),--pause-after $(PAUSE_AFTER)) $(if $(SYNTH),--synth $(SYNTH))
+	$(if $(BUDGET),--budget $(BUDGET)) $(if $(PAUSE_AFTER),--pause-after $(PAUSE_AFTER)) $(if $(SYNTH),--synth $(SYNTH)) \
+	$(if $(TEXT_TABLE),--text-table $(TEXT_TABLE))
 
 # SCENES posed, rendered and labelled layouts of ENV (envs.synth), for SYNTH=... of the training targets.
 synth-scenes: $(STAMP)
