@@ -4,6 +4,7 @@ configs). No jit: only argument parsing and config comparison."""
 from __future__ import annotations
 
 import json
+import os
 import shlex
 import shutil
 import subprocess
@@ -99,8 +100,9 @@ def test_refuses_a_recipe_that_would_train_something_else(tmp_path):
 
 def test_make_train_all_with_the_shipped_recipe_reads_it_and_never_writes_over_the_shipped_checkpoint(tmp_path):
     def make(*args, dry=True):
-        return subprocess.run(["make", *(["-n"] if dry else []), "train-all", *args], capture_output=True, text=True,
-                              cwd=ROOT)
+        env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL")}  # under make test
+        return subprocess.run(["make", "--no-print-directory", *(["-n"] if dry else []), "train-all", *args],
+                              capture_output=True, text=True, cwd=ROOT, env=env)
     r = make("ENV=pick", "RECIPE=shipped")
     assert r.returncode == 0, r.stderr
     line = [s for s in r.stdout.splitlines() if "jvf.pipeline" in s][-1]
@@ -118,7 +120,8 @@ def test_make_train_all_with_the_shipped_recipe_reads_it_and_never_writes_over_t
         (d / "manifest.json").write_text(json.dumps({"config": cfg}))
     ran = make("ENV=pick", "RECIPE=shipped", "TRAIN=echo", f"DATA_DIR={good}", dry=False)
     assert ran.returncode == 0, ran.stderr
-    assert ran.stdout.split("\n")[-2].split() == ["--stages", "encoder,world_model,prior,value", *recipe.train_args(man)]
+    echoed = [s.split() for s in ran.stdout.splitlines() if s.startswith("--stages")]  # make also prints the command
+    assert echoed == [["--stages", "encoder,world_model,prior,value", *recipe.train_args(man)]], ran.stdout
     refused = make("ENV=pick", "RECIPE=shipped", "TRAIN=echo", f"DATA_DIR={other}", dry=False)
     assert refused.returncode != 0 and "seed 9 != 0" in refused.stderr
     assert not [s for s in refused.stdout.splitlines() if s.startswith("--stages")]  # make echoes; echo never ran
