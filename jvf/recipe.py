@@ -40,6 +40,23 @@ class RecipeError(ValueError):
     pass
 
 
+def _full_names(argv: list[str], parser: argparse.ArgumentParser) -> list[str]:
+    """``argv`` with every option that argparse would accept as an abbreviation (``--no-prog``) written out in full,
+    so that dropping and comparing options by name cannot miss one. An ambiguous or unknown prefix is refused."""
+    known = sorted({s for a in parser._actions for s in a.option_strings if s.startswith("--")})
+    out = []
+    for a in argv:
+        name, eq, value = a.partition("=")
+        if a.startswith("--") and a != "--" and name not in known:
+            hits = [k for k in known if k.startswith(name)]
+            if len(hits) != 1:
+                why = f"ambiguous ({', '.join(hits)})" if hits else "unknown"
+                raise RecipeError(f"recorded option {name!r} is {why} for {parser.prog}")
+            a = hits[0] + eq + value
+        out.append(a)
+    return out
+
+
 def _strip(argv: list[str], drop: dict[str, bool]) -> list[str]:
     out, i = [], 0
     while i < len(argv):
@@ -84,7 +101,7 @@ def train_args(man: dict) -> list[str]:
             raise RecipeError(f"stage {name}'s recorded command does not split into arguments: {command!r}") from None
         if argv[:3] != ["python", "-m", "jvf.pipeline"]:
             raise RecipeError(f"stage {name}'s command is not a jvf.pipeline command: {argv[:3]}")
-        per_stage[name] = tuple(_strip(argv[3:], _DROP_TRAIN))
+        per_stage[name] = tuple(_strip(_full_names(argv[3:], pipeline.parser()), _DROP_TRAIN))
     if len(set(per_stage.values())) != 1:
         raise RecipeError("the stages were trained with different arguments, so there is no single recipe: "
                           + "; ".join(f"{k}: {shlex.join(v)}" for k, v in per_stage.items()))
@@ -111,7 +128,8 @@ def data_args(man: dict) -> list[str]:
     stored = man.get("data_config")
     if not isinstance(stored, dict) or stored.get("env") != man["env"]:
         raise RecipeError("the manifest records no data_config of its env")
-    recorded = _strip([str(a) for a in argv[4:]], _DROP_DATA)
+    gen = next(a for a in data._parser()._actions if isinstance(a, argparse._SubParsersAction)).choices["generate"]
+    recorded = _strip(_full_names([str(a) for a in argv[4:]], gen), _DROP_DATA)
     try:
         ns = data._parser().parse_args(["generate", "--env", man["env"], "--out", "-", *recorded])
     except SystemExit:

@@ -44,6 +44,26 @@ def test_strip_drops_run_local_options_in_both_spellings():
     assert recipe._strip(argv, recipe._DROP_TRAIN) == ["--config", "small", "--wm-residual", "--value-steps", "6000"]
 
 
+def test_abbreviated_options_in_a_recorded_command_are_read_as_argparse_reads_them(tmp_path):
+    man = json.loads(_copy(tmp_path).read_text())
+    short = json.loads(json.dumps(man))
+    for rec in short["stages"].values():  # argparse accepts unique prefixes, so a recorded command may hold them
+        rec["command"] = (rec["command"].replace("--wm-residual", "--wm-resid").replace("--no-progress", "--no-prog")
+                          + " --pause-a 99 --ckpt-ev=5")
+    assert recipe.train_args(short) == recipe.train_args(man)  # expanded, then the run-local ones dropped
+    amb = json.loads(json.dumps(man))
+    for rec in amb["stages"].values():
+        rec["command"] += " --wm 3"
+    with pytest.raises(recipe.RecipeError, match="'--wm' is ambiguous"):
+        recipe.train_args(amb)
+    dat = json.loads(json.dumps(man))
+    dat["data_command"] = [a.replace("--shard-episodes", "--shard-ep") for a in man["data_command"]] + ["--no-prog"]
+    assert recipe.data_args(dat) == recipe.data_args(man)
+    dat["data_command"] = man["data_command"] + ["--bogus"]
+    with pytest.raises(recipe.RecipeError, match="'--bogus' is unknown"):
+        recipe.data_args(dat)
+
+
 def _copy(tmp_path, env="pick"):
     d = tmp_path / env
     d.mkdir(parents=True)
