@@ -39,9 +39,11 @@ RECIPE  ?=
 ifneq ($(filter-out shipped,$(RECIPE)),)
 $(error RECIPE=$(RECIPE): the only recipe is RECIPE=shipped)
 endif
-# $(call recipe,train|data[,DIR]) sets $$jvf_recipe or stops the rule (DIR: refuse a dataset made otherwise there);
-# $(recipe_args) appends it.
-recipe = $(if $(RECIPE),jvf_recipe=$$($(PYTHON) -m jvf.recipe $(ENV) --what $(1) $(if $(2),--check-data $(2))) || exit 2;)
+# $(call recipe,train|data|synth[,DIR]) sets $$jvf_recipe or stops the rule (DIR: refuse a dataset made otherwise there);
+# $(recipe_args) appends it. With SYNTH=FILE the train recipe checks FILE against the scenes the shipped value stage
+# read and passes it on; `make synth-scenes ENV=... RECIPE=shipped` makes them (reproduced/$(ENV)_synth.npz).
+recipe = $(if $(RECIPE),jvf_recipe=$$($(PYTHON) -m jvf.recipe $(ENV) --what $(1) $(if $(2),--check-data $(2))$(recipe_synth)) || exit 2;)
+recipe_synth = $(if $(and $(filter train,$(1)),$(SYNTH)), --synth $(SYNTH))
 recipe_args = $(if $(RECIPE),$$jvf_recipe)
 DATA_DIR ?= $(if $(RECIPE),reproduced/$(ENV)_data,data/$(ENV))
 CKPT_DIR ?= $(if $(RECIPE),reproduced,checkpoints)/$(ENV)
@@ -53,14 +55,15 @@ IMAGE_SIZE := $(if $(filter tiny,$(CONFIG)),16,64)
 # TEXT_TABLE=.jvf_text/minilm_table.npz embeds the instructions from `make text-table`'s float16 table, as the shipped
 # pick, place and stack checkpoints were trained; without it the pipeline runs MiniLM (float32).
 SCENES  ?= 4096
-SYNTH_FILE ?= data/$(ENV)_synth$(SCENES).npz
+SYNTH_FILE ?= $(if $(RECIPE),reproduced/$(ENV)_synth.npz,data/$(ENV)_synth$(SCENES).npz)
 TRAIN := $(PYTHON) -m jvf.pipeline --env $(ENV) --data $(DATA_DIR) --out $(CKPT_DIR) --config $(CONFIG) \
-	$(if $(BUDGET),--budget $(BUDGET)) $(if $(PAUSE_AFTER),--pause-after $(PAUSE_AFTER)) $(if $(SYNTH),--synth $(SYNTH)) \
+	$(if $(BUDGET),--budget $(BUDGET)) $(if $(PAUSE_AFTER),--pause-after $(PAUSE_AFTER)) $(if $(RECIPE),,$(if $(SYNTH),--synth $(SYNTH))) \
 	$(if $(TEXT_TABLE),--text-table $(TEXT_TABLE))
 
 # SCENES posed, rendered and labelled layouts of ENV (envs.synth), for SYNTH=... of the training targets.
 synth-scenes: $(STAMP)
-	$(PYTHON) -m envs.synth --env $(ENV) --scenes $(SCENES) --image-size $(IMAGE_SIZE) --out $(SYNTH_FILE)
+	$(call recipe,synth) $(PYTHON) -m envs.synth --env $(ENV) --scenes $(SCENES) --image-size $(IMAGE_SIZE) \
+		--out $(SYNTH_FILE) $(recipe_args)
 
 data: $(STAMP)
 	$(call recipe,data) $(PYTHON) -m jvf.data generate --env $(ENV) --episodes $(EPISODES) --out $(DATA_DIR) \

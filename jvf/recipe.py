@@ -2,6 +2,7 @@
 
     python -m jvf.recipe pick --what train   # e.g. --config small_w256 --wm-residual --wm-rollout-steps 10 ...
     python -m jvf.recipe pick --what data    # e.g. --episodes 2048 --batch 256 --shard-episodes 256 --camera front
+    python -m jvf.recipe ENV --what synth    # a value stage that read synthetic scenes: the envs.synth arguments
     make train-all ENV=pick RECIPE=shipped   # the Makefile's use: data and all four stages as shipped
 
 The arguments come from ``checkpoints/<env>/manifest.json``: the stages' ``python -m jvf.pipeline`` command (the same
@@ -13,6 +14,13 @@ configs through ``jvf.pipeline``'s own parser, so a recipe that would train some
 printed. The data arguments are written out in full from the manifest's ``data_config`` (episodes, split, source,
 expert noise, batch, steps, frame size, camera, seed, shard size), so they depend on no default. ``--check-data DIR``
 also refuses a dataset in DIR whose config differs from that ``data_config``.
+
+Synthetic scenes (``jvf.pipeline --synth FILE``, a run-local path) are not printed from the recorded command. A value
+stage that read them recorded the scene file's meta; ``--what synth`` writes its ``envs.synth`` arguments out in full,
+and ``--what train`` then needs ``--synth FILE``: a scene file whose meta has the recorded scene config (env, split,
+frame size, camera, seed, count, chunk, IK iterations, modes), which goes into the printed arguments. A recipe without
+recorded scenes refuses ``--synth``. The file's digest is not compared: its meta holds the git revision and the command
+that made it, so a faithful rebuild has another digest.
 
 Not reproduced exactly: the shipped pick, place and stack checkpoints were trained with the float16 MiniLM table
 (``--text-table``, a run-local path); without one the pipeline embeds the instructions with float32 MiniLM.
@@ -29,11 +37,14 @@ from pathlib import Path
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 # option -> whether it takes a value; left out of a recipe (where things live, how a run reports, when it pauses)
 _DROP_TRAIN = {"--env": True, "--data": True, "--out": True, "--text-table": True, "--stages": True,
-               "--no-progress": False, "--pause-after": True, "--ckpt-every": True}
+               "--no-progress": False, "--pause-after": True, "--ckpt-every": True, "--synth": True}
 _DROP_DATA = {"--env": True, "--out": True, "--no-progress": False, "--log-fraction": True, "--log-dir": True,
               "--force": False}
 _DATA_FIELDS = ("episodes", "split", "source", "expert_noise", "batch", "steps", "image_size", "camera", "seed",
                 "shard_episodes")
+# scene-file meta field -> its envs.synth option: what makes the scenes (the rest of the meta says who made them)
+_SYNTH_FIELDS = {"env": "--env", "n": "--scenes", "split": "--split", "image_size": "--image-size",
+                 "camera": "--camera", "seed": "--seed", "chunk": "--chunk", "ik_iters": None, "modes": None}
 
 
 class RecipeError(ValueError):
@@ -85,8 +96,62 @@ def read_manifest(env: str, root: str | Path = CHECKPOINTS) -> dict:
     return man
 
 
-def train_args(man: dict) -> list[str]:
-    """The ``jvf.pipeline`` arguments that trained the manifest's stages, without the run-local ones."""
+def recorded_synth(man: dict) -> dict | None:
+    """The meta of the synthetic scenes the manifest's value stage read, or None when it read none."""
+    rec = ((man.get("stages") or {}).get("value") or {})
+    if not isinstance(rec, dict):
+        return None
+    command = rec.get("command")
+    used = isinstance(command, str) and any(a.split("=", 1)[0] == "--synth" for a in command.split())
+    info = rec.get("synth")
+    if info is None and not used:
+        return None
+    if not isinstance(info, dict) or not isinstance(info.get("meta"), dict):
+        raise RecipeError("the value stage's command reads synthetic scenes (--synth), but the manifest records no "
+                          "scene meta, so they cannot be rebuilt")
+    return info["meta"]
+
+
+def synth_args(man: dict) -> list[str]:
+    """The ``envs.synth`` arguments (without ``--out``) that make the scenes the value stage read, written out."""
+    meta = recorded_synth(man)
+    if meta is None:
+        raise RecipeError(f"the shipped {man.get('env')} value stage read no synthetic scenes")
+    from envs import synth
+
+    missing = [f for f in _SYNTH_FIELDS if f not in meta]
+    if missing:
+        raise RecipeError(f"the recorded scene meta lacks {missing}")
+    if meta["ik_iters"] != synth.IK_ITERS or list(meta["modes"]) != list(synth.MODES):
+        raise RecipeError(f"the recorded scenes were posed with {meta['ik_iters']} IK iterations and modes "
+                          f"{meta['modes']}; envs.synth now uses {synth.IK_ITERS} and {list(synth.MODES)}")
+    args = []
+    for f, opt in _SYNTH_FIELDS.items():
+        if opt:
+            args += [opt, str(meta[f])]
+    return args
+
+
+def check_synth(man: dict, path: str | Path) -> None:
+    """Refuse a scene file at ``path`` whose scene config is not the one the manifest's value stage read."""
+    want = recorded_synth(man)
+    if want is None:
+        raise RecipeError(f"the shipped {man.get('env')} value stage read no synthetic scenes: drop --synth/SYNTH")
+    from envs import synth
+
+    try:
+        _, have = synth.load(str(path))
+    except synth.SynthError as e:
+        raise RecipeError(str(e)) from None
+    bad = [f for f in _SYNTH_FIELDS if have.get(f) != want.get(f)]
+    if bad:
+        raise RecipeError(f"the scene file {str(path)!r} was made with another scene config than the shipped one ("
+                          + ", ".join(f"{f} {have.get(f)!r} != {want.get(f)!r}" for f in bad) + ")")
+
+
+def train_args(man: dict, synth: str | Path | None = None) -> list[str]:
+    """The ``jvf.pipeline`` arguments that trained the manifest's stages, without the run-local ones; with
+    ``synth``, a scene file checked by ``check_synth``, which a value stage that read synthetic scenes needs."""
     from jvf import pipeline
 
     try:
@@ -107,7 +172,8 @@ def train_args(man: dict) -> list[str]:
                           + "; ".join(f"{k}: {shlex.join(v)}" for k, v in per_stage.items()))
     args = list(next(iter(per_stage.values())))
     try:  # the check: these arguments rebuild the stored configs exactly
-        ns = pipeline.parser().parse_args(["--env", man["env"], "--data", "-", "--out", "-", *args])
+        scenes = ["--synth", "-"] if recorded_synth(man) is not None else []  # a placeholder: the path is run-local
+        ns = pipeline.parser().parse_args(["--env", man["env"], "--data", "-", "--out", "-", *args, *scenes])
         cfg = pipeline.config_from_args(ns)
     except (SystemExit, ValueError) as e:  # PipelineError is a ValueError
         why = f" ({e})" if isinstance(e, ValueError) else ""
@@ -115,6 +181,13 @@ def train_args(man: dict) -> list[str]:
     bad = pipeline.config_mismatch(man.get("configs", {}), cfg)
     if bad:
         raise RecipeError(f"the recorded arguments would train other configs than the manifest's (fields: {bad})")
+    if synth is not None:
+        check_synth(man, synth)
+        return args + ["--synth", str(synth)]
+    if recorded_synth(man) is not None:
+        raise RecipeError(f"the shipped value stage read synthetic scenes: make them with `python -m envs.synth "
+                          f"{shlex.join(synth_args(man))} --out FILE` (`make synth-scenes ENV={man['env']} "
+                          f"RECIPE=shipped`) and pass --synth FILE (SYNTH=FILE)")
     return args
 
 
@@ -170,14 +243,19 @@ def _shell_words(args: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m jvf.recipe", description=__doc__.split("\n")[0])
     ap.add_argument("env")
-    ap.add_argument("--what", choices=("train", "data"), default="train")
+    ap.add_argument("--what", choices=("train", "data", "synth"), default="train")
     ap.add_argument("--checkpoints", default=str(CHECKPOINTS), help="the folder of shipped checkpoints")
     ap.add_argument("--check-data", default=None, metavar="DIR",
                     help="also refuse the dataset in DIR unless it was made with the shipped data config")
+    ap.add_argument("--synth", default=None, metavar="FILE",
+                    help="--what train: the scene file for a value stage that read synthetic scenes (checked)")
     args = ap.parse_args(argv)
     try:
         man = read_manifest(args.env, args.checkpoints)
-        out = _shell_words(train_args(man) if args.what == "train" else data_args(man))
+        if args.synth is not None and args.what != "train":
+            raise RecipeError("--synth is read by --what train only")
+        out = _shell_words({"train": lambda: train_args(man, args.synth), "data": lambda: data_args(man),
+                            "synth": lambda: synth_args(man)}[args.what]())
         if args.check_data:
             check_data(man, args.check_data)
     except RecipeError as e:

@@ -64,6 +64,62 @@ def test_abbreviated_options_in_a_recorded_command_are_read_as_argparse_reads_th
         recipe.data_args(dat)
 
 
+def _scene_file(path, meta):
+    """A scene file that envs.synth.load accepts (zeros; the recipe reads its meta only)."""
+    import numpy as np
+
+    from envs import synth
+
+    n = meta["n"]
+    synth.save(str(path), {"image": np.zeros((n, 4, 4, 3), np.uint8), "success": np.zeros((n, 16), bool),
+                           "block_color": np.zeros((n, 3), np.int32), "bowl_color": np.zeros((n, 2), np.int32),
+                           "mode": np.zeros((n,), np.int32), "own": np.zeros((n,), np.int32)}, meta)
+    return path
+
+
+def test_a_value_stage_that_read_synthetic_scenes_needs_a_scene_file_of_the_recorded_config(tmp_path):
+    from envs import synth
+
+    man = json.loads(_copy(tmp_path).read_text())
+    assert recipe.recorded_synth(man) is None  # no shipped checkpoint read synthetic scenes
+    with pytest.raises(recipe.RecipeError, match="read no synthetic scenes"):
+        recipe.synth_args(man)
+    meta = {"env": "pick", "split": "train", "image_size": 64, "camera": "front", "seed": 3, "n": 8, "chunk": 8,
+            "ik_iters": synth.IK_ITERS, "modes": list(synth.MODES), "git_revision": "abc", "command": "old"}
+    syn = json.loads(json.dumps(man))
+    for rec in syn["stages"].values():
+        rec["command"] += " --synth /gone/pick_synth.npz --synth-weight 1"
+    syn["stages"]["value"]["synth"] = {"path": "/gone/pick_synth.npz", "sha256": "0" * 64, "scenes": 8, "meta": meta}
+    syn["configs"]["fields"]["synth_weight"] = 1.0
+    assert recipe.synth_args(syn) == ["--env", "pick", "--scenes", "8", "--split", "train", "--image-size", "64",
+                                      "--camera", "front", "--seed", "3", "--chunk", "8"]
+    with pytest.raises(recipe.RecipeError, match=r"envs\.synth --env pick --scenes 8 .* --out FILE.*SYNTH=FILE"):
+        recipe.train_args(syn)  # the recorded path is run-local: never printed, a rebuilt file is asked for
+    good = _scene_file(tmp_path / "good.npz", {**meta, "git_revision": "def", "command": "new"})
+    args = recipe.train_args(syn, good)
+    assert args[-2:] == ["--synth", str(good)] and "/gone/pick_synth.npz" not in args
+    assert args[:-2] == recipe.train_args(man) + ["--synth-weight", "1"]
+    other = _scene_file(tmp_path / "other.npz", {**meta, "seed": 4})
+    with pytest.raises(recipe.RecipeError, match="seed 4 != 3"):
+        recipe.train_args(syn, other)
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(good.read_bytes()[:200])
+    with pytest.raises(recipe.RecipeError, match="corrupt or truncated"):
+        recipe.train_args(syn, cut)
+    with pytest.raises(recipe.RecipeError, match="drop --synth"):
+        recipe.train_args(man, good)  # scenes the shipped checkpoint never read
+    lost = json.loads(json.dumps(syn))
+    del lost["stages"]["value"]["synth"]
+    with pytest.raises(recipe.RecipeError, match="records no scene meta"):
+        recipe.train_args(lost, good)
+    (tmp_path / "pick" / "manifest.json").write_text(json.dumps(syn))
+    cli = _main("pick", "--checkpoints", str(tmp_path), "--what", "synth")
+    assert cli.returncode == 0 and shlex.split(cli.stdout) == recipe.synth_args(syn)
+    cli = _main("pick", "--checkpoints", str(tmp_path), "--synth", str(good))
+    assert cli.returncode == 0 and shlex.split(cli.stdout) == args
+    assert _main("pick", "--checkpoints", str(tmp_path), "--what", "data", "--synth", str(good)).returncode == 2
+
+
 def _copy(tmp_path, env="pick"):
     d = tmp_path / env
     d.mkdir(parents=True)
@@ -128,6 +184,10 @@ def test_make_train_all_with_the_shipped_recipe_reads_it_and_never_writes_over_t
     line = [s for s in r.stdout.splitlines() if "jvf.pipeline" in s][-1]
     assert "jvf.recipe pick --what train --check-data reproduced/pick_data) || exit 2;" in line
     assert "--data reproduced/pick_data --out reproduced/pick" in line and line.endswith("$jvf_recipe")
+    syn = [s for s in make("ENV=pick", "RECIPE=shipped", "SYNTH=s.npz").stdout.splitlines() if "jvf.pipeline" in s][-1]
+    assert "--check-data reproduced/pick_data --synth s.npz) || exit 2;" in syn and syn.count("--synth") == 1  # checked
+    scenes = make("synth-scenes", "ENV=pick", "RECIPE=shipped").stdout  # (then -n train-all, a no-op extra target)
+    assert "jvf.recipe pick --what synth" in scenes and "--out reproduced/pick_synth.npz $jvf_recipe" in scenes
     plain = [s for s in make("ENV=pick").stdout.splitlines() if "jvf.pipeline" in s][-1]
     assert "jvf.recipe" not in plain and "--out checkpoints/pick" in plain and "jvf_recipe" not in plain
     bad = make("ENV=pick", "RECIPE=best")
