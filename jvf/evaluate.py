@@ -17,6 +17,7 @@ Prior:               min-over-K L2 between K sampled chunks and the true chunk, 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 
@@ -165,6 +166,31 @@ def _encode_all(enc_params, ecfg, frames: np.ndarray, chunk: int = 512) -> np.nd
     return pipeline.encode_in_chunks(enc_params, ecfg, np.asarray(frames), chunk)
 
 
+# The models' jitted forms take their params as arguments (not closed over: constants baked into a program would
+# compile it anew for every checkpoint and every call), and run in chunks of one shape (``pipeline.map_in_chunks``).
+# So each program compiles once per config and shape, and the persistent cache serves later runs.
+@functools.partial(jax.jit, static_argnums=1)
+def _scores_jit(v_params, vcfg, z, texts):  # z [B, N, D], texts [B, L, 384] -> V [B, L] (each state, its L texts)
+    return jax.vmap(lambda zz, cc: jax.vmap(lambda c1: value_mod.score(v_params, vcfg, zz, c1))(cc))(z, texts)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _rollout_jit(wm_params, wcfg, z0, s0, a):  # z0 [B, N, D], s0 [B, S], a [B, H, 7] -> z_hat [B, H, N, D]
+    return jax.vmap(lambda zz, ss, aa: wm.rollout(wm_params, wcfg, zz, ss, aa))(z0, s0, a)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 5, 6))
+def _prior_samples_jit(f_params, fcfg, keys, z, s, n: int, K: int):  # keys [C], z [C, N, D], s [C, S]
+    # -> K chunks per start [C, K, H, 7], with n flow steps
+    return jax.vmap(lambda k, zz, ss: jax.vmap(lambda kk: flow_mod.sample(f_params, fcfg, kk, zz, ss, n))(
+        jax.random.split(k, K)))(keys, z, s)
+
+
+def scores_under(v_params, vcfg, z: np.ndarray, texts: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """z [M, N, D], texts [M, L, 384] (state i's L texts) -> V [M, L] (host)."""
+    return pipeline.map_in_chunks(lambda zz, cc: _scores_jit(v_params, vcfg, zz, cc), (z, texts), chunk)
+
+
 def world_model_metrics(wm_params, wcfg, enc_params, ecfg, held: dict, *, horizons=(1, 5, 10), windows: int = 256,
                         seed: int = 0) -> dict:
     Hmax = min(max(horizons), int(np.asarray(held["valid"]).max()), wcfg.max_steps)
@@ -173,8 +199,7 @@ def world_model_metrics(wm_params, wcfg, enc_params, ecfg, held: dict, *, horizo
     w = pipeline.gather_window(held, ep, t, Hmax)
     z = _encode_all(enc_params, ecfg, np.asarray(w["frames"]).reshape((-1,) + w["frames"].shape[2:]))
     z = jnp.asarray(z.reshape((windows, Hmax + 1) + z.shape[1:]))  # [B, Hmax+1, N, D]
-    roll = jax.jit(jax.vmap(lambda zz, ss, aa: wm.rollout(wm_params, wcfg, zz, ss, aa)))
-    z_hat = roll(z[:, 0], w["s"][:, 0], w["a"])  # [B, Hmax, N, D]
+    z_hat = _rollout_jit(wm_params, wcfg, z[:, 0], w["s"][:, 0], w["a"])  # [B, Hmax, N, D]
     out = {}
     for h in horizons:
         model = float(jnp.abs(z_hat[:, h - 1] - z[:, h]).mean())
@@ -264,12 +289,10 @@ def value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held: dict,
         ee, tt = ee[pick], tt[pick]
     frames = np.asarray(held["images"])[ee, tt]
     z = jnp.asarray(_encode_all(enc_params, ecfg, frames))  # [M, N, D]
-    texts = jnp.asarray(held["text"])  # [E, 16, 384]
-    score_all = jax.jit(jax.vmap(lambda zz, cc: jax.vmap(lambda c1: value_mod.score(v_params, vcfg, zz, c1))(cc)))
+    texts = np.asarray(held["text"])  # [E, 16, 384]
 
     def scores_for(zs, eps):  # zs [M, N, D], eps [M] -> V under each of the episode's 16 texts [M, 16]
-        return np.concatenate([np.asarray(score_all(zs[i:i + 256], texts[eps[i:i + 256]]))
-                               for i in range(0, len(zs), 256)])
+        return scores_under(v_params, vcfg, zs, texts[eps])
 
     labels = np.asarray(held["success"])[ee, tt]  # [M, 16]
     s_real = scores_for(z, ee)
@@ -302,14 +325,14 @@ def value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held: dict,
         T = acts.shape[1]
         idx = np.clip(start[:, None] + np.arange(H)[None], 0, T - 1)
         u = acts[e_i[:, None], idx]  # [M', H, 7] (steps past k are never looked at)
-        z0 = jnp.asarray(_encode_all(enc_params, ecfg, np.asarray(held["images"])[e_i, start]))
-        s0 = jnp.asarray(np.asarray(held["states"])[e_i, start])
-        roll = jax.jit(jax.vmap(lambda zz, ss, uu: wm.rollout(wm_params, wcfg, zz, ss, uu)))
-        zh = []
-        for i in range(0, len(e_i), 256):
-            r = roll(z0[i:i + 256], s0[i:i + 256], jnp.asarray(u[i:i + 256]))
-            zh.append(np.asarray(jnp.take_along_axis(r, jnp.asarray(k_i[i:i + 256] - 1)[:, None, None, None], 1)[:, 0]))
-        zh = jnp.asarray(np.concatenate(zh))
+        z0 = _encode_all(enc_params, ecfg, np.asarray(held["images"])[e_i, start])  # [M', N, D]
+        s0 = np.asarray(held["states"])[e_i, start]
+
+        def at_k(zz, ss, uu, kk):  # the rollout's latent after kk steps [B, N, D]
+            r = _rollout_jit(wm_params, wcfg, zz, ss, uu)  # [B, H, N, D]
+            return jnp.take_along_axis(r, (kk - 1)[:, None, None, None], 1)[:, 0]
+
+        zh = pipeline.map_in_chunks(at_k, (z0, s0, u, k_i), 256)  # [M', N, D]
         s_im = scores_for(zh, e_i)
         out["auc_imagined"] = auc(s_im, labels[im])
         out["imagined_states"] = int(im.sum())
@@ -320,11 +343,15 @@ def value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held: dict,
     # Progress along successful episodes, own instruction, t = 0 .. first_success.
     fs = np.asarray(held["first_success"])
     rhos = []
-    one = jax.jit(lambda zz, c1: jax.vmap(lambda z1: value_mod.score(v_params, vcfg, z1, c1))(zz))
-    for e in np.nonzero(fs >= 2)[0][:64]:
-        zs = jnp.asarray(_encode_all(enc_params, ecfg, np.asarray(held["images"][e, :fs[e] + 1])))
-        v = np.asarray(one(zs, texts[e, int(held["instruction"][e])]))
-        rhos.append(spearman(v, np.arange(len(v))))
+    eps = np.nonzero(fs >= 2)[0][:64]
+    if len(eps):  # every frame of these episodes up to the first success, scored in one pass, then split by episode
+        e_f = np.concatenate([np.full(fs[e] + 1, e) for e in eps])
+        t_f = np.concatenate([np.arange(fs[e] + 1) for e in eps])
+        zs = _encode_all(enc_params, ecfg, np.asarray(held["images"])[e_f, t_f])
+        own_text = texts[e_f, np.asarray(held["instruction"])[e_f]][:, None]  # [F, 1, 384]
+        v_all = scores_under(v_params, vcfg, zs, own_text)[:, 0]  # [F]
+        for v in np.split(v_all, np.cumsum(fs[eps] + 1)[:-1]):
+            rhos.append(spearman(v, np.arange(len(v))))
     rhos = [r for r in rhos if np.isfinite(r)]
     out["progress_spearman_mean"] = float(np.mean(rhos)) if rhos else None
     out["progress_episodes"] = len(rhos)
@@ -373,9 +400,8 @@ def prior_metrics(f_params, fcfg, enc_params, ecfg, held: dict, *, K: int = 64, 
 
     out = {"K": K, "chunks": chunks, "flow_steps": {}}
     for n in steps:
-        samp = jax.jit(jax.vmap(lambda k, zz, ss: jax.vmap(
-            lambda kk: flow_mod.sample(f_params, fcfg, kk, zz, ss, n))(jax.random.split(k, K))))
-        u = np.asarray(samp(jax.random.split(jax.random.fold_in(key, n), chunks), z, s))
+        u = np.asarray(_prior_samples_jit(f_params, fcfg, jax.random.split(jax.random.fold_in(key, n), chunks), z, s,
+                                          n, K))
         out["flow_steps"][str(n)] = {"min_l2": min_l2(u), "in_bounds": float((np.abs(u) <= ACTION_HIGH + 1e-6).mean())}
     rng = np.random.default_rng(seed)
     g = np.clip(rng.normal(0.0, cem_init_std, (chunks, K, H, 7)), -ACTION_HIGH, ACTION_HIGH)

@@ -902,19 +902,26 @@ def _check_synth_resume(state_dir: Path, out: Path, synth_info: dict | None, wei
 _encode_frames_jit = jax.jit(encode_frames, static_argnums=1)  # one wrapper: its compile cache serves every call
 
 
+def map_in_chunks(fn, arrays: tuple, chunk: int) -> np.ndarray:
+    """``fn(*rows)`` over the leading axis of ``arrays`` (host or device, all of length n), ``chunk`` rows per call of
+    one compiled program: the last chunk is padded with its own first row, so no second shape compiles.
+    -> host [n, ...] (fn's rows, concatenated)."""
+    n = len(arrays[0])
+    chunk = min(chunk, n)
+    parts = []
+    for i in range(0, n, chunk):
+        xs = [np.asarray(a[i:i + chunk]) for a in arrays]
+        pad = chunk - len(xs[0])
+        if pad:
+            xs = [np.concatenate([x, x[:1].repeat(pad, 0)]) for x in xs]
+        parts.append(np.asarray(fn(*map(jnp.asarray, xs)))[:chunk - pad])
+    return np.concatenate(parts)
+
+
 def encode_in_chunks(enc_params, ecfg: enc.EncoderConfig, frames: np.ndarray, chunk: int = 512) -> np.ndarray:
     """frames [n, h, w, 3] u8 (host) -> z [n, N, D] (host) with the frozen encoder, ``chunk`` frames per call of one
-    compiled program (the last chunk is padded with its own first frame, so no second shape compiles)."""
-    chunk = min(chunk, len(frames))
-    f = _encode_frames_jit
-    parts = []
-    for i in range(0, len(frames), chunk):
-        x = frames[i:i + chunk]
-        pad = chunk - len(x)
-        if pad:
-            x = np.concatenate([x, x[:1].repeat(pad, 0)])
-        parts.append(np.asarray(f(enc_params, ecfg, jnp.asarray(x)))[:chunk - pad])
-    return np.concatenate(parts)
+    compiled program (``map_in_chunks``)."""
+    return map_in_chunks(lambda x: _encode_frames_jit(enc_params, ecfg, x), (np.asarray(frames),), chunk)
 
 
 def synth_device(scenes: dict, enc_params, ecfg: enc.EncoderConfig) -> dict:
