@@ -50,19 +50,27 @@ class StalledError(RuntimeError):
     """A computation stopped making progress (no CPU used while its results were awaited)."""
 
 
+POLL_FRACTION = 0.02  # await_ready sleeps this share of the time waited so far between polls (at most poll_s)
+
+
 def await_ready(tree, what: str, *, hint: str = "", stall_s: float = STALL_S, poll_s: float = 0.5, cpu_time=None):
     """Block until every array of ``tree`` is computed, like ``jax.block_until_ready``, but raise StalledError
     (naming ``what`` and ``hint``) instead of waiting forever when the process has used (almost) no CPU for
-    ``stall_s`` seconds while it waits. -> tree."""
+    ``stall_s`` seconds while it waits. -> tree.
+
+    The polls start 0.2 ms apart and spread out with the wait (``POLL_FRACTION`` of the time waited, at most
+    ``poll_s``), so a result is seen at most about 2% + 0.2 ms after it is ready: a fixed 0.5 s poll rounded every
+    MPC iteration up to the next half second."""
     import time
 
     import jax
 
     cpu_time = cpu_time or time.process_time
     leaves = [x for x in jax.tree_util.tree_leaves(tree) if hasattr(x, "is_ready")]
-    t_wall, t_cpu = time.monotonic(), cpu_time()
+    t0 = t_wall = time.monotonic()
+    t_cpu = cpu_time()
     while not all(x.is_ready() for x in leaves):
-        time.sleep(poll_s)
+        time.sleep(min(poll_s, 2e-4 + POLL_FRACTION * (time.monotonic() - t0)))
         now = time.monotonic()
         if now - t_wall < stall_s:
             continue
