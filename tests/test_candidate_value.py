@@ -146,10 +146,12 @@ def test_finetune_learns_the_instruction_pairs_and_without_them_is_unchanged():
     fixed = draw(np.random.default_rng(1), 256)
     table = np.asarray(tx.vecs)
 
+    rank_loss = jax.jit(value_mod.v_rank_loss, static_argnums=1)  # one program, not op by op
+
     def pair_loss(p):
-        return float(value_mod.v_rank_loss(p, vcfg, {"z_pos": fixed["z_i"], "z_neg": fixed["z_i"],
-                                                     "c_pos": table[fixed["pos"]], "c_neg": table[fixed["neg"]],
-                                                     "mask": np.broadcast_to(fixed["w_i"][None], (3, 256))}))
+        return float(rank_loss(p, vcfg, {"z_pos": fixed["z_i"], "z_neg": fixed["z_i"],
+                                         "c_pos": table[fixed["pos"]], "c_neg": table[fixed["neg"]],
+                                         "mask": np.broadcast_to(fixed["w_i"][None], (3, 256))}))
 
     p_one, met_one = av.finetune(*args, **dict(kw, steps=150), instr_pairs=draw, instr_weight=1.0)
     assert np.isfinite(met_one["instr"])

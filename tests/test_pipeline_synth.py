@@ -90,7 +90,9 @@ def test_synth_value_loss_is_bce_plus_listwise_over_the_scene_texts():
     z = jax.random.normal(jax.random.key(1), (2, 4, 8))
     syn = {"z": z, "spec": jnp.asarray(pipeline.text_specs(bc, wc)), "y": jnp.asarray(y)}
     n, key = 6, jax.random.key(2)
-    loss, m = pipeline.synth_value_loss(params, vcfg, syn, jnp.asarray(table), key, n)
+    # jitted (one program each) rather than op by op: eager dispatch compiles every primitive separately
+    loss_fn = jax.jit(pipeline.synth_value_loss, static_argnums=(1, 5))
+    loss, m = loss_fn(params, vcfg, syn, jnp.asarray(table), key, n)
     k_i, k_p = jax.random.split(key)  # the draws synth_value_loss makes
     idx = np.asarray(jax.random.randint(k_i, (n,), 0, 2))
     ph = np.asarray(jax.random.randint(k_p, (n, 16), 0, 2))
@@ -104,13 +106,14 @@ def test_synth_value_loss_is_bce_plus_listwise_over_the_scene_texts():
             cb = int(wc[e, b]) if name == "place" else int(bc[e, b]) if name == "stack" else 0
             c[r, j] = _embed([env_lang.render_text(name, ca, cb, phrasing=int(ph[r, j]))])[0]
     zz, yy = z[idx], jnp.asarray(y[idx])
-    want_bce = value_mod.bce_loss(params, vcfg, {"z": jnp.repeat(zz, 16, 0), "c": jnp.asarray(c.reshape(-1, 8)),
-                                                 "y": yy.reshape(-1)})
-    want_lw = value_mod.v_listwise_loss(params, vcfg, {"z": zz, "c": jnp.asarray(c), "y": yy})
+    want_bce = jax.jit(value_mod.bce_loss, static_argnums=1)(
+        params, vcfg, {"z": jnp.repeat(zz, 16, 0), "c": jnp.asarray(c.reshape(-1, 8)), "y": yy.reshape(-1)})
+    want_lw = jax.jit(value_mod.v_listwise_loss, static_argnums=1)(params, vcfg, {"z": zz, "c": jnp.asarray(c),
+                                                                                   "y": yy})
     np.testing.assert_allclose(float(m["synth_bce"]), float(want_bce), rtol=1e-5)
     np.testing.assert_allclose(float(m["synth_listwise"]), float(want_lw), rtol=1e-5)
     np.testing.assert_allclose(float(loss), float(want_bce + want_lw), rtol=1e-5)
-    g = jax.grad(lambda p: pipeline.synth_value_loss(p, vcfg, syn, jnp.asarray(table), key, n)[0])(params)
+    g = jax.jit(jax.grad(lambda p: pipeline.synth_value_loss(p, vcfg, syn, jnp.asarray(table), key, n)[0]))(params)
     assert float(sum(jnp.abs(x).sum() for x in jax.tree_util.tree_leaves(g))) > 0
 
 
