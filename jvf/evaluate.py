@@ -186,11 +186,6 @@ def _prior_samples_jit(f_params, fcfg, keys, z, s, n: int, K: int):  # keys [C],
         jax.random.split(k, K)))(keys, z, s)
 
 
-def scores_under(v_params, vcfg, z: np.ndarray, texts: np.ndarray, chunk: int = 256) -> np.ndarray:
-    """z [M, N, D], texts [M, L, 384] (state i's L texts) -> V [M, L] (host)."""
-    return pipeline.map_in_chunks(lambda zz, cc: _scores_jit(v_params, vcfg, zz, cc), (z, texts), chunk)
-
-
 def world_model_metrics(wm_params, wcfg, enc_params, ecfg, held: dict, *, horizons=(1, 5, 10), windows: int = 256,
                         seed: int = 0) -> dict:
     Hmax = min(max(horizons), int(np.asarray(held["valid"]).max()), wcfg.max_steps)
@@ -288,11 +283,11 @@ def value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held: dict,
         pick = rng.choice(len(ee), max_states, replace=False)
         ee, tt = ee[pick], tt[pick]
     frames = np.asarray(held["images"])[ee, tt]
-    z = jnp.asarray(_encode_all(enc_params, ecfg, frames))  # [M, N, D]
-    texts = np.asarray(held["text"])  # [E, 16, 384]
+    z = _encode_all(enc_params, ecfg, frames)  # [M, N, D] (host)
+    texts = jnp.asarray(held["text"])  # [E, 16, 384]
 
-    def scores_for(zs, eps):  # zs [M, N, D], eps [M] -> V under each of the episode's 16 texts [M, 16]
-        return scores_under(v_params, vcfg, zs, texts[eps])
+    def scores_for(zs, eps):  # zs [M, N, D], eps [M] -> V under each of the episode's 16 texts [M, 16] (host)
+        return pipeline.map_in_chunks(lambda zz, ee: _scores_jit(v_params, vcfg, zz, texts[ee]), (zs, eps), 256)
 
     labels = np.asarray(held["success"])[ee, tt]  # [M, 16]
     s_real = scores_for(z, ee)
@@ -348,8 +343,9 @@ def value_metrics(v_params, vcfg, wm_params, wcfg, enc_params, ecfg, held: dict,
         e_f = np.concatenate([np.full(fs[e] + 1, e) for e in eps])
         t_f = np.concatenate([np.arange(fs[e] + 1) for e in eps])
         zs = _encode_all(enc_params, ecfg, np.asarray(held["images"])[e_f, t_f])
-        own_text = texts[e_f, np.asarray(held["instruction"])[e_f]][:, None]  # [F, 1, 384]
-        v_all = scores_under(v_params, vcfg, zs, own_text)[:, 0]  # [F]
+        own_f = np.asarray(held["instruction"])[e_f]  # [F]
+        v_all = pipeline.map_in_chunks(  # V under the own text only (texts [B, 1, 384]) -> [F]
+            lambda zz, ee, oo: _scores_jit(v_params, vcfg, zz, texts[ee, oo][:, None]), (zs, e_f, own_f), 256)[:, 0]
         for v in np.split(v_all, np.cumsum(fs[eps] + 1)[:-1]):
             rhos.append(spearman(v, np.arange(len(v))))
     rhos = [r for r in rhos if np.isfinite(r)]
