@@ -415,6 +415,7 @@ def test_await_ready_raises_on_a_stall_and_waits_while_there_is_progress():
 def test_await_ready_polls_soon_after_the_start_and_spreads_out_with_the_wait(monkeypatch):
     """The poll interval is 0.2 ms + 2% of the time waited, capped at poll_s: a result ready after t seconds is
     seen by about 1.02 t + 0.2 ms (a fixed 0.5 s poll rounded every MPC iteration up to the next half second)."""
+    import itertools
     import time
 
     import jvf
@@ -428,7 +429,7 @@ def test_await_ready_polls_soon_after_the_start_and_spreads_out_with_the_wait(mo
 
     monkeypatch.setattr(time, "sleep", fake_sleep)
     monkeypatch.setattr(time, "monotonic", lambda: clock[0])
-    busy = iter(np.arange(0.0, 1e9, 1.0))
+    busy = itertools.count()  # one CPU second per poll: never declared hung
     jvf.await_ready([_Pending(400)], "wait", poll_s=0.5, cpu_time=lambda: float(next(busy)))
     assert len(sleeps) == 400 and sleeps[0] == pytest.approx(2e-4)
     waited = np.concatenate([[0.0], np.cumsum(sleeps)[:-1]])  # time waited before each sleep
