@@ -41,6 +41,11 @@ def main(argv=None) -> int:
                     help="guided: the action dimensions the guidance gradient moves")
     ap.add_argument("--at-clean-estimate", action="store_true",
                     help="guided: take the value gradient at the flow's clean estimate (through the flow network)")
+    ap.add_argument("--guide-score", default="logit", choices=("logit", "log_prob"),
+                    help="guided: guide with the value logit, or with log sigmoid(logit), the log-probability of success")
+    ap.add_argument("--trust-radius", type=float, default=None,
+                    help="guided: keep each guided sample within this fraction of the action bounds of the unguided "
+                         "prior sample from the same noise")
     ap.add_argument("--disagreement-penalty", type=float, default=0.0,
                     help="select and guided: score minus this times the value ensemble's disagreement")
     ap.add_argument("--seed", type=int, default=0)
@@ -68,7 +73,8 @@ def main(argv=None) -> int:
         kw = {"disagreement_penalty": args.disagreement_penalty} if planner in ("select", "guided") else {}
         if planner == "guided":
             kw.update(guidance=args.guidance, candidate_batch=args.candidate_batch, guide_schedule=args.guide_schedule,
-                      guide_dims=args.guide_dims, at_clean_estimate=args.at_clean_estimate)
+                      guide_dims=args.guide_dims, at_clean_estimate=args.at_clean_estimate,
+                      guide_score=args.guide_score, trust_radius=args.trust_radius)
         try:
             agent = mpc.load_agent(args.ckpt, planner, K=args.K, **kw)
         except (mpc.AgentError, ValueError) as e:

@@ -74,10 +74,11 @@ GUIDE_SCHEDULE = "linear"
 def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, guidance: float = GUIDE_ALPHA,
                    objective: str = "terminal", candidate_batch: int | None = None,
                    guide_schedule: str = GUIDE_SCHEDULE,
-                   guide_dims: str = "all", at_clean_estimate: bool = False, disagreement_penalty: float = 0.0):
+                   guide_dims: str = "all", at_clean_estimate: bool = False, disagreement_penalty: float = 0.0,
+                   guide_score: str = "logit", trust_radius: float | None = None):
     """The default config of each planner at horizon H (CEM: V-JEPA 2-AC's scheme with the value objective).
     Guided only: candidate_batch (candidates guided at once, a memory bound), guide_schedule (jvf.flow.AlphaSchedule
-    kind with scale ``guidance``), guide_dims, at_clean_estimate; see GuidedConfig. disagreement_penalty: select and
+    kind with scale ``guidance``), guide_dims, at_clean_estimate, guide_score, trust_radius; see GuidedConfig. disagreement_penalty: select and
     guided (both guidance and selection)."""
     if planner == "select":
         return planners.SelectConfig(K=K, H=H, objective=objective, disagreement_penalty=disagreement_penalty)
@@ -87,7 +88,8 @@ def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, g
         alpha = float(guidance) if guide_schedule == "constant" else AlphaSchedule(guide_schedule, float(guidance))
         return planners.GuidedConfig(K=K, H=H, alpha_schedule=alpha, objective=objective,
                                      candidate_batch=candidate_batch, guide_dims=guide_dims,
-                                     at_clean_estimate=at_clean_estimate, disagreement_penalty=disagreement_penalty)
+                                     at_clean_estimate=at_clean_estimate, disagreement_penalty=disagreement_penalty,
+                                     guide_score=guide_score, trust_radius=trust_radius)
     if planner == "cem":
         return planners.CEMConfig(K=K, H=H, iterations=iterations, elites=max(1, K // 8), objective=objective)
     raise AgentError(f"unknown planner {planner!r}; choose one of {', '.join(PLANNERS)}")

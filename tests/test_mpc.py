@@ -195,3 +195,13 @@ def test_episode_outcomes_own_count_is_the_reported_success(result):
     out = mpc.episode_outcomes(result)
     assert out["episodes"] == 1 and out["own"] == int(result["success"].sum())
     assert out["same_task_other"] == 0  # a drawer scene has one drawer instruction
+
+
+def test_planner_config_passes_the_guided_options_through():
+    cfg = mpc.planner_config("guided", 10, K=8, guide_score="log_prob", trust_radius=0.2, guide_schedule="constant",
+                             guidance=0.001)
+    assert (cfg.K, cfg.H, cfg.guide_score, cfg.trust_radius, cfg.alpha_schedule) == (8, 10, "log_prob", 0.2, 0.001)
+    default = mpc.planner_config("guided", 10)
+    assert (default.guide_score, default.trust_radius) == ("logit", None)
+    with pytest.raises(ValueError, match="guide_score must be"):
+        mpc.planner_config("guided", 10, guide_score="prob")

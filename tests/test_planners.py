@@ -223,6 +223,52 @@ def test_guide_fn_dims_and_disagreement_penalty():
         guided.make_guide_fn(MODELS, "terminal", OBS, TARGET, disagreement_penalty=1.0)
 
 
+def test_guided_trust_radius_keeps_samples_near_their_prior_sample():
+    """trust_radius r clips each guided sample to within r * ACTION_HIGH of the unguided sample from the same key:
+    r = 0 is select exactly (same candidates, scores and choice); a small r binds (the toy guidance moves far)."""
+    sel4 = P.SelectConfig(K=GUI.K, H=H)
+    s_chunk, _, s_info = select.plan(sel4, MODELS, {}, OBS, TARGET, KEY)
+    g_chunk, _, g_info = guided.plan(dataclasses.replace(GUI, trust_radius=0.0), MODELS, {}, OBS, TARGET, KEY)
+    np.testing.assert_array_equal(np.asarray(g_info["scores"]), np.asarray(s_info["scores"]))
+    np.testing.assert_array_equal(np.asarray(g_chunk), np.asarray(s_chunk))
+    r = 0.5
+    chunk, _, info = guided.plan(dataclasses.replace(GUI, trust_radius=r), MODELS, {}, OBS, TARGET, KEY)
+    keys = jax.random.split(jax.random.split(KEY)[0], GUI.K)  # the planner's candidate keys
+    u0 = np.asarray(toy_propose(PARAMS, keys[int(info["chosen"])], Z0, S0))  # [H, 7] the chosen one's prior sample
+    bound = r * np.asarray(common.ACTION_HIGH)  # [7]
+    dev = np.abs(np.asarray(chunk) - u0)
+    assert np.all(dev <= bound + 1e-6)
+    assert np.any(np.isclose(dev, bound, atol=1e-6))  # the clip is active, not trivially met
+    assert err(chunk) < err(u0)  # guidance still improves on the prior sample inside the region
+    with pytest.raises(ValueError, match="trust_radius must be"):
+        dataclasses.replace(GUI, trust_radius=-0.1)
+    no_prior = P.Models(PARAMS, toy_rollout, toy_terminal, None, None, toy_guided_propose)
+    with pytest.raises(ValueError, match="needs models.propose"):
+        guided.plan(dataclasses.replace(GUI, trust_radius=r), no_prior, {}, OBS, TARGET, KEY)
+
+
+def test_guide_score_log_prob_scales_the_gradient_by_the_failure_probability():
+    """guide_score 'log_prob' guides with log sigmoid(score): value log sigmoid(v), gradient sigmoid(-v) dv/du."""
+    u = 0.1 * jax.random.normal(KEY, (H, 7))
+    f_logit = guided.make_guide_fn(MODELS, "terminal", OBS, TARGET)
+    f_lp = guided.make_guide_fn(MODELS, "terminal", OBS, TARGET, guide_score="log_prob")
+    v = float(f_logit(u, 0.0))
+    np.testing.assert_allclose(float(f_lp(u, 0.0)), np.log(1.0 / (1.0 + np.exp(-v))), rtol=1e-6)
+    g, g_lp = np.asarray(jax.grad(f_logit)(u, 0.0)), np.asarray(jax.grad(f_lp)(u, 0.0))
+    assert np.abs(g).max() > 0.1
+    np.testing.assert_allclose(g_lp, g / (1.0 + np.exp(v)), rtol=1e-5, atol=1e-7)
+    # selection still ranks by the score itself
+    cfg = dataclasses.replace(GUI, guide_score="log_prob")
+    chunk, _, info = guided.plan(cfg, MODELS, {}, OBS, TARGET, KEY)
+    np.testing.assert_allclose(float(info["chosen_score"]), float(f_logit(chunk, 0.0)), rtol=1e-5)
+    for bad, match in ((dict(guide_score="prob"), "guide_score must be"),
+                       (dict(guide_score="log_prob", objective="image"), "needs objective 'terminal'")):
+        with pytest.raises(ValueError, match=match):
+            dataclasses.replace(GUI, **bad)
+    with pytest.raises(ValueError, match="log_prob needs objective"):
+        common.score_fn(MODELS, "trajectory", TARGET, log_prob=True)
+
+
 def test_nan_candidates_never_chosen():
     chunk, _, info = select.plan(SEL, NAN_MODELS, {}, OBS, TARGET, KEY)
     sc = np.asarray(info["scores"])

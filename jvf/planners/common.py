@@ -81,10 +81,18 @@ def objective_fn(models: Models, objective: str, goal) -> Callable[[Array], Arra
     raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
 
 
-def score_fn(models: Models, objective: str, goal, disagreement_penalty: float = 0.0) -> Callable[[Array], Array]:
+def score_fn(models: Models, objective: str, goal, disagreement_penalty: float = 0.0, *,
+             log_prob: bool = False) -> Callable[[Array], Array]:
     """-> f(z_hat [H, N, D]) -> [] float32 to MAXIMISE: objective(z_hat) - disagreement_penalty * disagreement at the
-    imagined end state. The one score that select ranks by and guided both guides with and ranks by."""
+    imagined end state. The one score that select ranks by and guided both guides with and ranks by.
+    log_prob=True (objective 'terminal' only, whose score is a success logit): log sigmoid(objective) in place of the
+    objective, the log-probability of success; its gradient (1 - sigmoid) * d logit fades once success is predicted."""
     f = objective_fn(models, objective, goal)
+    if log_prob:
+        if objective != "terminal":
+            raise ValueError(f"log_prob needs objective 'terminal' (a success logit), got {objective!r}")
+        logit = f
+        f = lambda z_hat: jax.nn.log_sigmoid(logit(z_hat).astype(jnp.float32))  # noqa: E731
     if disagreement_penalty <= 0:
         return lambda z_hat: f(z_hat).astype(jnp.float32)
     if models.disagreement is None:
