@@ -69,16 +69,22 @@ class Agent:
 # constant 0.002 in 0/25 (experiments/results/guided_variants_drawer_cpu.md).
 GUIDE_ALPHA = 0.0005
 GUIDE_SCHEDULE = "linear"
+# Guide with log sigmoid(V), the log-probability of success (GuidedConfig.guide_score), since session 39: on one H100,
+# drawer, K=16, 4 seeds x 100 held-out-paraphrase episodes, the same scenes for both, it succeeded in 354/400 against
+# 319/400 for guiding with the logit (Fisher p = 0.001; experiments/results/gpu_h100_2026-12-24_session39.md).
+# Objectives other than "terminal" have no success logit and keep guide_score "logit".
+GUIDE_SCORE = "log_prob"
 
 
 def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, guidance: float = GUIDE_ALPHA,
                    objective: str = "terminal", candidate_batch: int | None = None,
                    guide_schedule: str = GUIDE_SCHEDULE,
                    guide_dims: str = "all", at_clean_estimate: bool = False, disagreement_penalty: float = 0.0,
-                   guide_score: str = "logit", trust_radius: float | None = None):
+                   guide_score: str | None = None, trust_radius: float | None = None):
     """The default config of each planner at horizon H (CEM: V-JEPA 2-AC's scheme with the value objective).
     Guided only: candidate_batch (candidates guided at once, a memory bound), guide_schedule (jvf.flow.AlphaSchedule
-    kind with scale ``guidance``), guide_dims, at_clean_estimate, guide_score, trust_radius; see GuidedConfig. disagreement_penalty: select and
+    kind with scale ``guidance``), guide_dims, at_clean_estimate, guide_score (None: GUIDE_SCORE with the terminal
+    objective, "logit" with the others), trust_radius; see GuidedConfig. disagreement_penalty: select and
     guided (both guidance and selection)."""
     if planner == "select":
         return planners.SelectConfig(K=K, H=H, objective=objective, disagreement_penalty=disagreement_penalty)
@@ -86,6 +92,8 @@ def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, g
         from jvf.flow import AlphaSchedule
 
         alpha = float(guidance) if guide_schedule == "constant" else AlphaSchedule(guide_schedule, float(guidance))
+        if guide_score is None:
+            guide_score = GUIDE_SCORE if objective == "terminal" else "logit"
         return planners.GuidedConfig(K=K, H=H, alpha_schedule=alpha, objective=objective,
                                      candidate_batch=candidate_batch, guide_dims=guide_dims,
                                      at_clean_estimate=at_clean_estimate, disagreement_penalty=disagreement_penalty,

@@ -41,6 +41,12 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--guidance", type=float, default=None,
                     help="guided planner's alpha scale in raw action units (default jvf.mpc.GUIDE_ALPHA, with "
                          "jvf.mpc.GUIDE_SCHEDULE's ramp over the flow)")
+    ap.add_argument("--guide-score", default=None, choices=("logit", "log_prob"),
+                    help="guided planner: guide with the value logit or with log sigmoid(logit), the log-probability of "
+                         "success (default jvf.mpc.GUIDE_SCORE)")
+    ap.add_argument("--max-steps", type=int, default=None,
+                    help="end each episode after this many env steps, rounded up to whole re-plans (default: the env's "
+                         "episode length)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoints", default=None, help="folder holding <env>/ (default: the shipped checkpoints/)")
     ap.add_argument("--log", default=None,
@@ -62,10 +68,10 @@ def validate(args) -> None:
         raise PlanError(f"unknown split {args.split!r}; known splits: {', '.join(splits.SPLITS)}")
     if args.language_split not in ("train", "heldout_paraphrase"):
         raise PlanError(f"unknown --language-split {args.language_split!r}; use train or heldout_paraphrase")
-    for name, lo in (("episodes", 1), ("K", 1), ("h", 1)):
+    for name, lo in (("episodes", 1), ("K", 1), ("h", 1), ("max_steps", 1)):
         v = getattr(args, name)
         if v is not None and v < lo:
-            raise PlanError(f"--{name} must be >= {lo}, got {v}")
+            raise PlanError(f"--{name.replace('_', '-')} must be >= {lo}, got {v}")
     if args.instruction is not None:
         from jvf.language import InstructionError, validate_instruction
 
@@ -124,7 +130,9 @@ def run_cli(args) -> int:
     print(f"[jvf] loading checkpoints from {ckpt} (planner {args.planner}, K={K}, h={args.h}, "
           f"device {jax.devices()[0]})", flush=True)
     try:
-        kw = {"guidance": args.guidance} if args.planner == "guided" and args.guidance is not None else {}
+        kw = {}
+        if args.planner == "guided":
+            kw = {k: v for k, v in (("guidance", args.guidance), ("guide_score", args.guide_score)) if v is not None}
         agent = mpc.load_agent(ckpt, args.planner, K=K, **kw)
     except (checkpoint.CheckpointError, mpc.AgentError) as e:
         raise PlanError(f"checkpoint problem in {ckpt}: {e}") from None
@@ -148,6 +156,10 @@ def run_cli(args) -> int:
             texts.append(args.instruction)
             specs.append(ALL_SPECS[j])
     T = env.episode_steps
+    if args.max_steps is not None:
+        T = min(T, args.max_steps)
+        print(f"[jvf] --max-steps: each episode ends after {-(-T // args.h) * args.h} steps at most (a whole number "
+              f"of re-plans of {args.h} actions)", flush=True)
     print(f"[jvf] compiling the MPC program (render + encode + plan + {args.h} env steps, vmapped over "
           f"{args.episodes} episode(s)); on a CPU this takes a few minutes the first time, then it is cached", flush=True)
     t_start = time.perf_counter()
@@ -160,7 +172,7 @@ def run_cli(args) -> int:
         print(msg, flush=True)
 
     res = runner.run(key, args.episodes, language_split=args.language_split, texts=texts, specs=specs,
-                     on_step=on_step)
+                     on_step=on_step, max_replans=None if args.max_steps is None else -(-T // args.h))
     for e in range(args.episodes):
         print(f"[jvf] episode {e}: {'SUCCESS' if res['success'][e] else 'failure'} after {int(res['steps'][e])} steps"
               f"  instruction: {res['texts'][e]!r}", flush=True)

@@ -202,6 +202,8 @@ def test_planner_config_passes_the_guided_options_through():
                              guidance=0.001)
     assert (cfg.K, cfg.H, cfg.guide_score, cfg.trust_radius, cfg.alpha_schedule) == (8, 10, "log_prob", 0.2, 0.001)
     default = mpc.planner_config("guided", 10)
-    assert (default.guide_score, default.trust_radius) == ("logit", None)
+    assert (default.guide_score, default.trust_radius) == (mpc.GUIDE_SCORE, None) == ("log_prob", None)
+    # an objective with no success logit guides with its own score
+    assert mpc.planner_config("guided", 10, objective="trajectory").guide_score == "logit"
     with pytest.raises(ValueError, match="guide_score must be"):
         mpc.planner_config("guided", 10, guide_score="prob")

@@ -22,6 +22,7 @@ def run(*argv):
     (["--instruction", ""], "bad --instruction"),
     (["--K", "0"], "--K must be >= 1"),
     (["--h", "0"], "--h must be >= 1"),
+    (["--max-steps", "0"], "--max-steps must be >= 1"),
     (["--video", "x.avi"], "--video must end in"),
 ])
 def test_bad_input_is_rejected(argv, needle, capsys):
@@ -50,20 +51,22 @@ def test_subprocess_exit_code_and_message():
 
 
 def test_cli_end_to_end_with_tiny_checkpoints(tiny_run, tmp_path, capsys):
-    """Plan one episode on CPU with the tiny checkpoints; the MCAP log replays and matches the printed result."""
+    """Plan one episode on CPU with the tiny checkpoints, cut to two re-plans by --max-steps; the MCAP log replays and
+    matches the printed result."""
     from jvf import logs
 
     _, ckpt, _, _ = tiny_run
     log = tmp_path / "ep.mcap"
-    argv = ["--env", "drawer", "--checkpoints", str(ckpt.parent), "--K", "4", "--h", "4", "--log", str(log),
-            "--video", str(tmp_path / "ep.gif")]
+    argv = ["--env", "drawer", "--checkpoints", str(ckpt.parent), "--K", "4", "--h", "4", "--max-steps", "7",
+            "--log", str(log), "--video", str(tmp_path / "ep.gif")]
     assert plan.main(argv) == 0
     out = capsys.readouterr().out
     assert "compiling the MPC program" in out and "wrote 1 MCAP log" in out
+    assert "each episode ends after 8 steps at most" in out
     ep = logs.read_log(log)
     assert ep.error is None and logs.validate_schemas(ep) == []
     assert ep.info["source"] == "plan" and ep.info["planner"] == "select"
-    assert ep.num_steps >= 2 and len(ep.topic("/plan")) >= 1
+    assert 2 <= ep.num_steps <= 9 and 1 <= len(ep.topic("/plan")) <= 2  # /state: the reset state and <= 8 steps
     plan_msg = ep.topic("/plan")[0].data
     assert len(plan_msg["candidate_values"]) == 4 and len(plan_msg["predicted_values"]) == 4
     assert ep.success in (True, False)
