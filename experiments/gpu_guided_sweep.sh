@@ -7,7 +7,7 @@
 #   EPISODES        episodes per variant (default 100)
 #   LIMIT_S         time limit per variant in seconds (default 110)
 # Each variant writes $OUT/guided_<ENV>_<name>_seed<SEED>.json (closed_loop saves after every batch) and its log.
-#   base     the default: logit guidance, linear ramp alpha(tau) = 0.0005 tau
+#   base     logit guidance, linear ramp alpha(tau) = 0.0005 tau (the default until session 39)
 #   lp       guide with log sigmoid(logit) (the write-up's p(u | O=1) ~ p(u) sigmoid(V)^beta), same ramp
 #   lp10     the same with ten times the ramp scale (0.005), since (1 - sigmoid(V)) shrinks the pull
 #   tr       logit guidance, default ramp, each sample kept within 0.2 of the action bounds of its prior sample
@@ -16,10 +16,10 @@ ENV=${ENV:-drawer}; K=${K:-16}; BATCH=${BATCH:-50}; SEED=${SEED:-0}; EPISODES=${
 VARIANTS=${VARIANTS:-base,lp,lp10,tr,lp10tr}
 . experiments/gpu_lib.sh
 declare -A FLAGS=(
-  [base]=""
+  [base]="--guide-score logit"
   [lp]="--guide-score log_prob"
   [lp10]="--guide-score log_prob --guidance 0.005"
-  [tr]="--trust-radius 0.2"
+  [tr]="--guide-score logit --trust-radius 0.2"
   [lp10tr]="--guide-score log_prob --guidance 0.005 --trust-radius 0.2"
 )
 for v in ${VARIANTS//,/ }; do
