@@ -42,8 +42,8 @@ def main(argv=None) -> int:
     ap.add_argument("--at-clean-estimate", action="store_true",
                     help="guided: take the value gradient at the flow's clean estimate (through the flow network)")
     ap.add_argument("--guide-score", default=None, choices=("logit", "log_prob"),
-                    help="guided: guide with the value logit, or with log sigmoid(logit), the log-probability of success "
-                         f"(default jvf.mpc.GUIDE_SCORE, {mpc.GUIDE_SCORE!r}, with the terminal objective)")
+                    help="guided: guide with the value logit, or with log sigmoid(logit), the log-probability of "
+                         f"success (default jvf.mpc.GUIDE_SCORE, {mpc.GUIDE_SCORE!r}, with the terminal objective)")
     ap.add_argument("--trust-radius", type=float, default=None,
                     help="guided: keep each guided sample within this fraction of the action bounds of the unguided "
                          "prior sample from the same noise")

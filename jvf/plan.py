@@ -42,8 +42,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="guided planner's alpha scale in raw action units (default jvf.mpc.GUIDE_ALPHA, with "
                          "jvf.mpc.GUIDE_SCHEDULE's ramp over the flow)")
     ap.add_argument("--guide-score", default=None, choices=("logit", "log_prob"),
-                    help="guided planner: guide with the value logit or with log sigmoid(logit), the log-probability of "
-                         "success (default jvf.mpc.GUIDE_SCORE)")
+                    help="guided planner: guide with the value logit or with log sigmoid(logit), the "
+                         "log-probability of success (default jvf.mpc.GUIDE_SCORE)")
     ap.add_argument("--max-steps", type=int, default=None,
                     help="end each episode after this many env steps, rounded up to whole re-plans (default: the env's "
                          "episode length)")

@@ -9,10 +9,10 @@ guide_score "log_prob" guides with log sigmoid(score), the log-probability of su
 write-up's posterior p(u | O=1) ~ p_theta(u) sigmoid(V)^beta, whose pull fades on candidates already predicted to
 succeed (selection still ranks by the score itself). trust_radius r keeps each guided sample within r * ACTION_HIGH
 (elementwise) of the unguided prior sample ``models.propose`` draws with the same key, i.e. from the same noise (the
-pair is exact when the proposer's flow steps equal num_steps): guidance then refines a prior sample, never leaves it;
-r = 0 gives select's candidates exactly. planner_state passes through. info adds "guide_grad" [S, H, 7] (the chosen sample's gradients, if the proposer
-reports "grad"), "guide_u_tau" [S, H, 7] (the points they were taken at) and "num_nonfinite" (summed over K, if
-reported).
+pair is exact when the proposer's flow steps equal num_steps); r = 0 gives select's candidates exactly.
+planner_state passes through. info adds "guide_grad" [S, H, 7] (the chosen sample's gradients before any trust-region
+clip, if the proposer reports "grad"), "guide_u_tau" [S, H, 7] (the points they were taken at) and "num_nonfinite"
+(summed over K, if reported).
 """
 from __future__ import annotations
 
@@ -51,7 +51,6 @@ class GuidedConfig:
     candidate_batch: int | None = None
     guide_score: str = "logit"  # "logit": guide with the score; "log_prob": with log sigmoid(score) (terminal only)
     trust_radius: float | None = None  # None, or r >= 0: |u - u_prior| <= r * ACTION_HIGH per element
-
 
     def __post_init__(self):
         if self.K < 1 or self.H < 1 or self.num_steps < 1:
