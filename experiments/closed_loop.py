@@ -20,6 +20,19 @@ from experiments.common import provenance, write_json
 from jvf import evaluate, mpc
 
 
+def rollouts_per_plan(cfg) -> int:
+    """World-model rollouts of H steps one plan runs to rank its candidates, the compute RQ2 compares planners at:
+    select K, CEM K x iterations, guided K x (num_steps + 1), num_steps of them with a backward pass (one per flow step
+    for the guidance gradient, then the scoring). The one rollout of the chosen chunk for the logged values is left
+    out, as it is the same for every planner."""
+    name = type(cfg).__name__
+    if name == "CEMConfig":
+        return cfg.K * cfg.iterations
+    if name == "GuidedConfig":
+        return cfg.K * (cfg.num_steps + 1)
+    return cfg.K
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.closed_loop", description=__doc__.split("\n")[0])
     ap.add_argument("--ckpt", required=True)
@@ -31,6 +44,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=100)
     ap.add_argument("--K", type=int, default=64)
     ap.add_argument("--execute", type=int, default=2)
+    ap.add_argument("--cem-iterations", type=int, default=10,
+                    help="cem only: CEM iterations per plan (K x this many world-model rollouts per plan)")
     ap.add_argument("--guidance", type=float, default=mpc.GUIDE_ALPHA,
                     help="scale of guided sampling's alpha (raw action units)")
     ap.add_argument("--candidate-batch", type=int, default=None,
@@ -72,6 +87,8 @@ def main(argv=None) -> int:
 
     for planner in [p for p in args.planners.split(",") if p]:
         kw = {"disagreement_penalty": args.disagreement_penalty} if planner in ("select", "guided") else {}
+        if planner == "cem":
+            kw["iterations"] = args.cem_iterations
         if planner == "guided":
             kw.update(guidance=args.guidance, candidate_batch=args.candidate_batch, guide_schedule=args.guide_schedule,
                       guide_dims=args.guide_dims, at_clean_estimate=args.at_clean_estimate,
@@ -110,6 +127,7 @@ def main(argv=None) -> int:
                                 "wall_seconds": time.perf_counter() - t0,
                                 "iteration_ms_mean": 1e3 * float(np.mean(iters)) if iters else None,
                                 "batch": args.batch, "K": args.K, "execute": args.execute,
+                                "wm_rollouts_per_plan": rollouts_per_plan(agent.planner_cfg),
                                 "planner_config": repr(agent.planner_cfg), "complete": done >= args.episodes,
                                 "outcomes": dict(outcomes)}
             save()
