@@ -17,7 +17,8 @@ import numpy as np
 
 import envs
 from experiments.common import provenance, write_json
-from jvf import evaluate, mpc
+from jvf import evaluate, mpc, planners
+from jvf.planners.guided import GUIDE_SCORES
 
 
 def rollouts_per_plan(cfg) -> int:
@@ -25,10 +26,9 @@ def rollouts_per_plan(cfg) -> int:
     select K, CEM K x iterations, guided K x (num_steps + 1), num_steps of them with a backward pass (one per flow step
     for the guidance gradient, then the scoring). The one rollout of the chosen chunk for the logged values is left
     out, as it is the same for every planner."""
-    name = type(cfg).__name__
-    if name == "CEMConfig":
+    if isinstance(cfg, planners.CEMConfig):
         return cfg.K * cfg.iterations
-    if name == "GuidedConfig":
+    if isinstance(cfg, planners.GuidedConfig):
         return cfg.K * (cfg.num_steps + 1)
     return cfg.K
 
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
                     help="guided: the action dimensions the guidance gradient moves")
     ap.add_argument("--at-clean-estimate", action="store_true",
                     help="guided: take the value gradient at the flow's clean estimate (through the flow network)")
-    ap.add_argument("--guide-score", default=None, choices=("logit", "log_prob"),
+    ap.add_argument("--guide-score", default=None, choices=GUIDE_SCORES,
                     help="guided: guide with the value logit, or with log sigmoid(logit), the log-probability of "
                          f"success (default jvf.mpc.GUIDE_SCORE, {mpc.GUIDE_SCORE!r}, with the terminal objective)")
     ap.add_argument("--trust-radius", type=float, default=None,

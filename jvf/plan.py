@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 PLANNERS = ("select", "guided", "cem")
+GUIDE_SCORES = ("logit", "log_prob")  # jvf.planners.guided.GUIDE_SCORES, kept here so --help needs no jax import
 EXIT_USAGE, EXIT_MISSING = 2, 2
 CHECKPOINT_ROOT = Path(__file__).resolve().parent.parent / "checkpoints"
 
@@ -41,7 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--guidance", type=float, default=None,
                     help="guided planner's alpha scale in raw action units (default jvf.mpc.GUIDE_ALPHA, with "
                          "jvf.mpc.GUIDE_SCHEDULE's ramp over the flow)")
-    ap.add_argument("--guide-score", default=None, choices=("logit", "log_prob"),
+    ap.add_argument("--guide-score", default=None, choices=GUIDE_SCORES,
                     help="guided planner: guide with the value logit or with log sigmoid(logit), the "
                          "log-probability of success (default jvf.mpc.GUIDE_SCORE)")
     ap.add_argument("--max-steps", type=int, default=None,
@@ -172,7 +173,7 @@ def run_cli(args) -> int:
         print(msg, flush=True)
 
     res = runner.run(key, args.episodes, language_split=args.language_split, texts=texts, specs=specs,
-                     on_step=on_step, max_replans=None if args.max_steps is None else -(-T // args.h))
+                     on_step=on_step, max_replans=-(-T // args.h))  # T: the env's length or --max-steps
     for e in range(args.episodes):
         print(f"[jvf] episode {e}: {'SUCCESS' if res['success'][e] else 'failure'} after {int(res['steps'][e])} steps"
               f"  instruction: {res['texts'][e]!r}", flush=True)

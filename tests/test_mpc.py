@@ -207,3 +207,7 @@ def test_planner_config_passes_the_guided_options_through():
     assert mpc.planner_config("guided", 10, objective="trajectory").guide_score == "logit"
     with pytest.raises(ValueError, match="guide_score must be"):
         mpc.planner_config("guided", 10, guide_score="prob")
+    from jvf import plan
+    from jvf.planners import guided
+
+    assert plan.GUIDE_SCORES == guided.GUIDE_SCORES  # the CLI's copy, kept free of the jax import
