@@ -381,7 +381,13 @@ def nearer_block_accuracy(scores: np.ndarray, held: dict, ep: np.ndarray, t: np.
 
 
 def prior_metrics(f_params, fcfg, enc_params, ecfg, held: dict, *, K: int = 64, chunks: int = 256,
-                  steps=(1, 2, 5, 10, 20), cem_init_std: float = 0.05, seed: int = 0) -> dict:
+                  steps=(1, 2, 5, 10, 20), cem_init_std=None, seed: int = 0) -> dict:
+    """cem_init_std: a number or 7 (per action dimension); None is CEM's default, V-JEPA 2-AC's (0.05 in xyz, 1 on
+    the gripper; until session 40 this metric used 0.05 in every dimension)."""
+    from jvf.planners import cem as cem_mod
+
+    std = np.asarray(cem_mod.per_dim(cem_mod.VJEPA2_INIT_STD if cem_init_std is None else cem_init_std,
+                                     "cem_init_std"), np.float32)  # [7]
     H = fcfg.H
     key = jax.random.key(seed)
     ep, t = pipeline.sample_starts(key, held["valid"], H, chunks)
@@ -400,9 +406,9 @@ def prior_metrics(f_params, fcfg, enc_params, ecfg, held: dict, *, K: int = 64, 
                                           n, K))
         out["flow_steps"][str(n)] = {"min_l2": min_l2(u), "in_bounds": float((np.abs(u) <= ACTION_HIGH + 1e-6).mean())}
     rng = np.random.default_rng(seed)
-    g = np.clip(rng.normal(0.0, cem_init_std, (chunks, K, H, 7)), -ACTION_HIGH, ACTION_HIGH)
+    g = np.clip(rng.normal(0.0, std, (chunks, K, H, 7)), -ACTION_HIGH, ACTION_HIGH)
     g[..., 3:6] = 0.0  # CEM's fix_rotation default
-    out["cem_initial_gaussian"] = {"min_l2": min_l2(g), "std": cem_init_std}
+    out["cem_initial_gaussian"] = {"min_l2": min_l2(g), "std": std.tolist()}
     valid = np.asarray(held["valid"])
     acts = np.concatenate([np.asarray(held["actions"][e, :valid[e]]) for e in range(len(valid))])
     mu, sd = acts.mean(0), acts.std(0)

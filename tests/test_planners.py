@@ -129,6 +129,45 @@ def test_cem_clips_xyz():
     assert float(jnp.max(jnp.abs(chunk[:, 6]))) <= 1.0
 
 
+def grip_rollout(p, z, s, u):  # z [1, 2], u [H, 7] -> [H, 1, 2]: only the gripper command moves z (its first entry)
+    def step(zc, a):
+        zn = zc + jnp.stack([a[6], 0.0])[None]
+        return zn, zn
+    return jax.lax.scan(step, z, u)[1]
+
+
+def test_cem_defaults_are_vjepa2_ac_and_explore_the_gripper():
+    """V-JEPA 2-AC's CEM starts the gripper's std at 1 (xyz at maxnorm 0.05), momenta 0.25/0.95 xyz, 0.15/0.15
+    gripper. A world that needs gripper commands summing to 2 over H = 4 steps is solved in 2 iterations with those
+    defaults, and is out of reach of the former single std of 0.05 with zero momenta."""
+    d = P.CEMConfig()
+    assert d.init_std == (0.05,) * 6 + (1.0,)
+    assert d.momentum_mean == (0.25,) * 6 + (0.15,) and d.momentum_std == (0.95,) * 6 + (0.15,)
+    assert P.CEMConfig(init_std=0.3).init_std == (0.3,) * 7  # one number broadcasts
+    models = P.Models(PARAMS, grip_rollout, toy_terminal, toy_trajectory, toy_propose, toy_guided_propose)
+    target = Z0 + jnp.array([[2.0, 0.0]])
+
+    def final_err(**kw):
+        cfg = P.CEMConfig(K=64, iterations=2, elites=8, objective="terminal", H=H, **kw)
+        chunk, _, _ = cem.plan(cfg, models, cem.init_state(cfg), OBS, target, KEY)
+        return float(jnp.linalg.norm(grip_rollout(PARAMS, Z0, S0, chunk)[-1] - target))
+
+    assert final_err() < 0.3
+    assert final_err(init_std=0.05, momentum_mean=0.0, momentum_std=0.0) > 1.5
+
+
+def test_cem_momentum_blends_per_dimension():
+    """One iteration: new mean = m * old + (1 - m) * elite mean, dimension by dimension (here xyz m = 0.5, others 0)."""
+    m = (0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0)
+    base = dict(K=32, iterations=1, elites=4, init_std=0.3, xyz_clip=1.0, action_high=WIDE, objective="terminal", H=H,
+                momentum_std=0.0)
+    c0, _, _ = cem.plan(P.CEMConfig(momentum_mean=0.0, **base), MODELS, cem.init_state(P.CEMConfig(**base)), OBS, TARGET, KEY)
+    c1, _, _ = cem.plan(P.CEMConfig(momentum_mean=m, **base), MODELS, cem.init_state(P.CEMConfig(**base)), OBS,
+                        TARGET, KEY)  # same key: same samples, same elites; the initial mean is zero
+    np.testing.assert_allclose(np.asarray(c1[:, :3]), 0.5 * np.asarray(c0[:, :3]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(c1[:, 6]), np.asarray(c0[:, 6]), atol=1e-6)
+
+
 def test_select_beats_prior_and_nears_optimum(runs):
     chunk, _, info = runs["sel"]
     assert err(chunk) < 0.2, err(chunk)
@@ -318,6 +357,10 @@ def test_bad_configs_and_shapes():
         P.CEMConfig(K=4, elites=8)
     with pytest.raises(ValueError):
         P.CEMConfig(objective="nope")
+    with pytest.raises(ValueError, match="init_std must be a number or 7"):
+        P.CEMConfig(init_std=(0.1, 0.2))
+    with pytest.raises(ValueError, match="momenta"):
+        P.CEMConfig(momentum_std=(0.5,) * 6 + (1.0,))
     with pytest.raises(ValueError):
         P.SelectConfig(temperature=0.0)
     with pytest.raises(ValueError):

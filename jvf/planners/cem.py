@@ -4,9 +4,16 @@ A diagonal Gaussian over [H, 7] chunks. Each iteration (``lax.scan``): sample K 
 +-bounds (xyz to +-xyz_clip, rotation to +-ACTION_HIGH[3:6], gripper to +-1; rotation set to 0 if fix_rotation),
 evaluate all K with ONE vmapped rollout, take the top ``elites`` (non-finite scores are masked to -inf and never
 count as elites), refit mean/std to the elites, blend with momentum (new = m * old + (1 - m) * fit), floor std at
-min_std. The returned chunk is the final mean (clipped). Momentum follows V-JEPA 2-AC (notebooks/utils/mpc_utils.py):
-m = 0 means "take the elite fit". Differences from it: one momentum pair for all dims (no separate gripper momenta),
-gripper clipped to +-action_high[6] (theirs +-0.75), a single init_std, a min_std floor, no gripper rounding.
+min_std. The returned chunk is the final mean (clipped).
+
+The defaults are V-JEPA 2-AC's scheme (facebookresearch/vjepa2, notebooks/utils/mpc_utils.py, ``cem``): the std
+starts at maxnorm = 0.05 in xyz and at 1 on the gripper (whose action, there as here, is a delta of an opening or
+closedness in [0, 1]); the momenta are 0.25 (mean) and 0.95 (std) in xyz, 0.15 and 0.15 on the gripper.
+``init_std``, ``momentum_mean`` and ``momentum_std`` take one number for every dimension or a 7-tuple. Remaining
+differences from it: gripper clipped to +-action_high[6] (theirs +-0.75), a min_std floor, no rounding of small
+gripper means, ``elites`` is set by the caller (theirs 10 of 100 samples; ``jvf.mpc.planner_config`` uses K / 8).
+Until session 40 the defaults were one std of 0.05 for all dimensions and momenta of 0, which left the gripper
+command nearly fixed at its initial mean; results of that time record it in their ``planner_config``.
 
 info: "scores" [K] of the LAST iteration; "chosen" = K (the final mean, appended as candidate K) or -1 on fallback;
 "chosen_score" = objective at the final mean; "final_std" [H, 7]; "iteration_best" [iterations]. Fallback (hold
@@ -19,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import numbers
 
 import jax
 import jax.numpy as jnp
@@ -27,15 +35,30 @@ from jvf.planners import common
 
 Array = jax.Array
 
+# V-JEPA 2-AC's CEM schedule per action dimension (xyz, rotation, gripper); see the module docstring
+VJEPA2_INIT_STD = (0.05,) * 6 + (1.0,)
+VJEPA2_MOMENTUM_MEAN = (0.25,) * 6 + (0.15,)
+VJEPA2_MOMENTUM_STD = (0.95,) * 6 + (0.15,)
+
+
+def per_dim(x, name: str) -> tuple:
+    """A number or a 7-sequence -> a 7-tuple of floats (hashable, so configs stay static jit arguments)."""
+    if isinstance(x, numbers.Real):
+        return (float(x),) * common.ACTION_DIM
+    v = tuple(float(e) for e in x)
+    if len(v) != common.ACTION_DIM:
+        raise ValueError(f"{name} must be a number or {common.ACTION_DIM} numbers, got {len(v)}")
+    return v
+
 
 @dataclasses.dataclass(frozen=True)
 class CEMConfig:
     K: int = 256
     iterations: int = 10
     elites: int = 32
-    momentum_mean: float = 0.0
-    momentum_std: float = 0.0
-    init_std: float = 0.05
+    momentum_mean: float | tuple = VJEPA2_MOMENTUM_MEAN  # one number, or 7 (per action dimension)
+    momentum_std: float | tuple = VJEPA2_MOMENTUM_STD
+    init_std: float | tuple = VJEPA2_INIT_STD
     min_std: float = 1e-4
     xyz_clip: float = common.ACTION_HIGH[0]
     fix_rotation: bool = True
@@ -50,9 +73,11 @@ class CEMConfig:
             raise ValueError(f"need 1 <= elites <= K, got elites={self.elites}, K={self.K}")
         if self.iterations < 1 or self.H < 1:
             raise ValueError("iterations and H must be >= 1")
-        if not (0.0 <= self.momentum_mean < 1.0 and 0.0 <= self.momentum_std < 1.0):
+        for name in ("momentum_mean", "momentum_std", "init_std"):
+            object.__setattr__(self, name, per_dim(getattr(self, name), name))
+        if not all(0.0 <= m < 1.0 for m in self.momentum_mean + self.momentum_std):
             raise ValueError("momenta must be in [0, 1)")
-        if self.init_std <= 0 or self.min_std < 0 or self.xyz_clip <= 0:
+        if min(self.init_std) <= 0 or self.min_std < 0 or self.xyz_clip <= 0:
             raise ValueError("init_std and xyz_clip must be > 0, min_std >= 0")
         if len(self.action_high) != common.ACTION_DIM:
             raise ValueError(f"action_high must have {common.ACTION_DIM} entries")
@@ -85,7 +110,9 @@ def plan(cfg: CEMConfig, models: common.Models, planner_state: dict, obs: dict, 
     z, s = obs["z"], obs["s"]
     f = common.objective_fn(models, cfg.objective, goal)  # z_hat [H, N, D] -> []
     mean0 = _clip(cfg, planner_state["mean"].astype(jnp.float32))
-    std0 = jnp.full((cfg.H, common.ACTION_DIM), cfg.init_std, jnp.float32)
+    std0 = jnp.broadcast_to(jnp.asarray(cfg.init_std, jnp.float32), (cfg.H, common.ACTION_DIM))  # [H, 7]
+    mm = jnp.asarray(cfg.momentum_mean, jnp.float32)  # [7]
+    ms = jnp.asarray(cfg.momentum_std, jnp.float32)  # [7]
 
     def it(carry, k):
         mean, std = carry
@@ -100,8 +127,8 @@ def plan(cfg: CEMConfig, models: common.Models, planner_state: dict, obs: dict, 
         fit_mean = jnp.einsum("e,ehm->hm", w, el) / jnp.maximum(nw, 1.0)
         fit_std = jnp.sqrt(jnp.einsum("e,ehm->hm", w, (el - fit_mean) ** 2) / jnp.maximum(nw, 1.0))
         ok = nw > 0
-        new_mean = jnp.where(ok, cfg.momentum_mean * mean + (1 - cfg.momentum_mean) * fit_mean, mean)
-        new_std = jnp.where(ok, cfg.momentum_std * std + (1 - cfg.momentum_std) * fit_std, std)
+        new_mean = jnp.where(ok, mm * mean + (1 - mm) * fit_mean, mean)  # [H, 7]
+        new_std = jnp.where(ok, ms * std + (1 - ms) * fit_std, std)
         new_std = jnp.maximum(new_std, cfg.min_std)
         return (_clip(cfg, new_mean), new_std), (scores, u)
 
