@@ -33,6 +33,45 @@ def rollouts_per_plan(cfg) -> int:
     return cfg.K
 
 
+def plan_summary(res: dict, execute: int) -> dict:
+    """What the chosen chunks were, from a Runner.run result, over the plans of episodes still running: the mean
+    chosen score (the value's success logit with the terminal objective) and its sigmoid, split by whether the
+    episode ended in success (a model that rates failing episodes' chunks as likely successes is being fooled), and
+    the mean |xyz| and |gripper| command of the executed actions. Sums, so batches add up; summary_means turns them into means."""
+    out = {"plans": 0, "logit_sum": 0.0, "prob_sum": 0.0, "prob_sum_success": 0.0, "plans_success": 0,
+           "prob_sum_failure": 0.0, "plans_failure": 0, "xyz_abs_sum": 0.0, "gripper_abs_sum": 0.0, "actions": 0}
+    ok = np.asarray(res["success"], bool)  # [E] final success
+    for rec in res["records"]:
+        live = ~np.asarray(rec["done_before"], bool)  # [E]
+        score = np.asarray(rec["chosen_score"], np.float64)  # [E]
+        live &= np.isfinite(score)
+        prob = 1.0 / (1.0 + np.exp(-score))
+        out["plans"] += int(live.sum())
+        out["logit_sum"] += float(score[live].sum())
+        out["prob_sum"] += float(prob[live].sum())
+        for name, m in (("success", live & ok), ("failure", live & ~ok)):
+            out[f"prob_sum_{name}"] += float(prob[m].sum())
+            out[f"plans_{name}"] += int(m.sum())
+        act = np.asarray(rec["chunk"])[:, :execute]  # [E, execute, 7]
+        ran = live[:, None] & ~np.asarray(rec["ended_exec"], bool)  # [E, execute]
+        out["xyz_abs_sum"] += float(np.abs(act[..., :3])[ran].sum())
+        out["gripper_abs_sum"] += float(np.abs(act[..., 6])[ran].sum())
+        out["actions"] += int(ran.sum())
+    return out
+
+
+def summary_means(tot: dict) -> dict:
+    """Summed plan_summary -> means (None where nothing was counted)."""
+    def mean(a, n):
+        return tot[a] / tot[n] if tot[n] else None
+    return {"plans": tot["plans"], "chosen_logit_mean": mean("logit_sum", "plans"),
+            "chosen_success_prob_mean": mean("prob_sum", "plans"),
+            "chosen_success_prob_mean_succeeded_episodes": mean("prob_sum_success", "plans_success"),
+            "chosen_success_prob_mean_failed_episodes": mean("prob_sum_failure", "plans_failure"),
+            "executed_abs_xyz_mean": None if not tot["actions"] else tot["xyz_abs_sum"] / (3 * tot["actions"]),
+            "executed_abs_gripper_mean": mean("gripper_abs_sum", "actions")}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.closed_loop", description=__doc__.split("\n")[0])
     ap.add_argument("--ckpt", required=True)
@@ -65,12 +104,18 @@ def main(argv=None) -> int:
     ap.add_argument("--disagreement-penalty", type=float, default=0.0,
                     help="select and guided: score minus this times the value ensemble's disagreement")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-replans", type=int, default=None,
+                    help="diagnostics: stop every episode after this many re-plans (success then counts only what "
+                         "happened by then; the result records max_replans)")
     ap.add_argument("--text-table", default=None)
     ap.add_argument("--log-dir", default=None, help="also write one MCAP log per episode here")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     if args.env not in envs.ENV_NAMES:
         print(f"error: unknown env {args.env!r}; known: {', '.join(envs.ENV_NAMES)}", file=sys.stderr)
+        return 2
+    if args.max_replans is not None and args.max_replans < 1:
+        print(f"error: --max-replans must be at least 1, got {args.max_replans}", file=sys.stderr)
         return 2
     embed = None
     if args.text_table:
@@ -102,6 +147,7 @@ def main(argv=None) -> int:
                                                      image_size=agent.encoder.cfg.image_size))
         succ, steps, iters = [], [], []
         outcomes = {}  # summed mpc.episode_outcomes over the batches
+        plans = {}  # summed plan_summary over the batches
         t0 = time.perf_counter()
         done = 0
         while done < args.episodes:
@@ -109,7 +155,7 @@ def main(argv=None) -> int:
             note = " (this batch compiles the MPC program)" if done == 0 else ""
             print(f"[jvf] {planner}: episodes {done}..{done + n - 1}{note}", flush=True)
             res = runner.run(jax.random.fold_in(jax.random.key(args.seed), done), n,
-                             language_split=args.language_split, text_embed=embed)
+                             language_split=args.language_split, text_embed=embed, max_replans=args.max_replans)
             succ.extend(res["success"].tolist())
             steps.extend(res["steps"].tolist())
             iters.extend(res["iteration_seconds"][1:] if done == 0 else res["iteration_seconds"])
@@ -119,6 +165,8 @@ def main(argv=None) -> int:
                                        force=True, start_index=done)
             for name, v in mpc.episode_outcomes(res).items():
                 outcomes[name] = outcomes.get(name, 0) + v
+            for name, v in plan_summary(res, args.execute).items():
+                plans[name] = plans.get(name, 0) + v
             done += n
             k = int(np.sum(succ))
             lo, hi = evaluate.wilson(k, len(succ))
@@ -129,7 +177,8 @@ def main(argv=None) -> int:
                                 "batch": args.batch, "K": args.K, "execute": args.execute,
                                 "wm_rollouts_per_plan": rollouts_per_plan(agent.planner_cfg),
                                 "planner_config": repr(agent.planner_cfg), "complete": done >= args.episodes,
-                                "outcomes": dict(outcomes)}
+                                "outcomes": dict(outcomes), "chosen_plans": summary_means(plans),
+                                "max_replans": args.max_replans}
             save()
         print(f"[jvf] {planner}: {k}/{len(succ)} = {k / len(succ):.3f} (95% CI {lo:.3f}-{hi:.3f}); episodes in which "
               f"another instruction of the task held: {outcomes['same_task_other']} ({outcomes['same_task_other_only']} "
