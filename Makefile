@@ -7,6 +7,7 @@ STAMP   := $(VENV)/.jvf-installed
 ENV     ?= drawer
 EPISODES ?= 2000
 CONFIG  ?= default
+TEST_WORKERS ?= 2
 export JAX_COMPILATION_CACHE_DIR ?= $(HOME)/.cache/jvf/jax
 export PYTHONUNBUFFERED := 1
 
@@ -25,7 +26,9 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 test: $(STAMP)
-	$(PYTHON) -m pytest -q --durations=15 tests
+	@# Two pytest-xdist workers (one per CI core), whole files per worker so that module fixtures compile once;
+	@# session fixtures compile once per worker. TEST_WORKERS=0 runs in one process.
+	$(PYTHON) -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile) --durations=15 tests
 
 demo: $(STAMP)
 	$(PYTHON) -m jvf.plan --env drawer

@@ -1,4 +1,6 @@
-"""Shared test setup: CPU, the persistent compilation cache, and session-scoped env programs (compile once)."""
+"""Shared test setup: CPU, the persistent compilation cache, and session-scoped env programs (compiled once per
+pytest process: once, or once per xdist worker under `make test`; the persistent cache lets a worker reuse what the
+other wrote)."""
 
 from __future__ import annotations
 
