@@ -14,6 +14,7 @@ import time
 
 import jax
 import numpy as np
+from scipy import special
 
 import envs
 from experiments.common import provenance, write_json
@@ -37,7 +38,8 @@ def plan_summary(res: dict, execute: int) -> dict:
     """What the chosen chunks were, from a Runner.run result, over the plans of episodes still running: the mean
     chosen score (the value's success logit with the terminal objective) and its sigmoid, split by whether the
     episode ended in success (a model that rates failing episodes' chunks as likely successes is being fooled), and
-    the mean |xyz| and |gripper| command of the executed actions. Sums, so batches add up; summary_means turns them into means."""
+    the mean |xyz| and |gripper| command of the executed actions. Sums, so batches add up; summary_means turns them
+    into means."""
     out = {"plans": 0, "logit_sum": 0.0, "prob_sum": 0.0, "prob_sum_success": 0.0, "plans_success": 0,
            "prob_sum_failure": 0.0, "plans_failure": 0, "xyz_abs_sum": 0.0, "gripper_abs_sum": 0.0, "actions": 0}
     ok = np.asarray(res["success"], bool)  # [E] final success
@@ -45,7 +47,7 @@ def plan_summary(res: dict, execute: int) -> dict:
         live = ~np.asarray(rec["done_before"], bool)  # [E]
         score = np.asarray(rec["chosen_score"], np.float64)  # [E]
         live &= np.isfinite(score)
-        prob = 1.0 / (1.0 + np.exp(-score))
+        prob = special.expit(score)  # [E] sigmoid
         out["plans"] += int(live.sum())
         out["logit_sum"] += float(score[live].sum())
         out["prob_sum"] += float(prob[live].sum())
@@ -68,7 +70,7 @@ def summary_means(tot: dict) -> dict:
             "chosen_success_prob_mean": mean("prob_sum", "plans"),
             "chosen_success_prob_mean_succeeded_episodes": mean("prob_sum_success", "plans_success"),
             "chosen_success_prob_mean_failed_episodes": mean("prob_sum_failure", "plans_failure"),
-            "executed_abs_xyz_mean": None if not tot["actions"] else tot["xyz_abs_sum"] / (3 * tot["actions"]),
+            "executed_abs_xyz_mean": None if not tot["actions"] else mean("xyz_abs_sum", "actions") / 3,
             "executed_abs_gripper_mean": mean("gripper_abs_sum", "actions")}
 
 

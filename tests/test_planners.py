@@ -161,9 +161,10 @@ def test_cem_momentum_blends_per_dimension():
     m = (0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0)
     base = dict(K=32, iterations=1, elites=4, init_std=0.3, xyz_clip=1.0, action_high=WIDE, objective="terminal", H=H,
                 momentum_std=0.0)
-    c0, _, _ = cem.plan(P.CEMConfig(momentum_mean=0.0, **base), MODELS, cem.init_state(P.CEMConfig(**base)), OBS, TARGET, KEY)
-    c1, _, _ = cem.plan(P.CEMConfig(momentum_mean=m, **base), MODELS, cem.init_state(P.CEMConfig(**base)), OBS,
-                        TARGET, KEY)  # same key: same samples, same elites; the initial mean is zero
+    cfg0, cfg1 = P.CEMConfig(momentum_mean=0.0, **base), P.CEMConfig(momentum_mean=m, **base)
+    c0, _, _ = cem.plan(cfg0, MODELS, cem.init_state(cfg0), OBS, TARGET, KEY)
+    c1, _, _ = cem.plan(cfg1, MODELS, cem.init_state(cfg1), OBS, TARGET, KEY)  # same key: same samples and elites;
+    # the initial mean is zero, so xyz is halved and the rest is the elite fit
     np.testing.assert_allclose(np.asarray(c1[:, :3]), 0.5 * np.asarray(c0[:, :3]), atol=1e-6)
     np.testing.assert_allclose(np.asarray(c1[:, 6]), np.asarray(c0[:, 6]), atol=1e-6)
 
