@@ -87,6 +87,9 @@ def main(argv=None) -> int:
     ap.add_argument("--execute", type=int, default=2)
     ap.add_argument("--cem-iterations", type=int, default=10,
                     help="cem only: CEM iterations per plan (K x this many world-model rollouts per plan)")
+    ap.add_argument("--cem-scale", default="vjepa2", choices=mpc.CEM_SCALES,
+                    help="cem only: V-JEPA 2-AC's std and bounds (std 0.05 in xyz, 1 on the gripper), or the training "
+                         "data's (std = the per-dimension action std the prior was fitted to, bounds |mean| + 3 std)")
     ap.add_argument("--guidance", type=float, default=mpc.GUIDE_ALPHA,
                     help="scale of guided sampling's alpha (raw action units)")
     ap.add_argument("--candidate-batch", type=int, default=None,
@@ -135,7 +138,7 @@ def main(argv=None) -> int:
     for planner in [p for p in args.planners.split(",") if p]:
         kw = {"disagreement_penalty": args.disagreement_penalty} if planner in ("select", "guided") else {}
         if planner == "cem":
-            kw["iterations"] = args.cem_iterations
+            kw.update(iterations=args.cem_iterations, cem_scale=args.cem_scale)
         if planner == "guided":
             kw.update(guidance=args.guidance, candidate_batch=args.candidate_batch, guide_schedule=args.guide_schedule,
                       guide_dims=args.guide_dims, at_clean_estimate=args.at_clean_estimate,

@@ -5,16 +5,21 @@
 #   BUDGETS    world-model rollouts per plan, comma-separated, from the table below (default 64,176,704)
 #   SEED       closed-loop seed (default 1; guided K = 16 and K = 64 have complete H100 runs at seeds 1 and 2)
 #   EPISODES   episodes per run (default 100)
-#   LIMIT_S    time limit per run in seconds (default 110)
+#   LIMIT_S    time limit per run in seconds (default 110; a first batch of 50 with a cold cache needs about 100)
+#   CEM_SCALES CEM variants, comma-separated (default vjepa2,data): "vjepa2" runs as cem_<budget>, "data" (CEM at the
+#              training data's action std and bounds, --cem-scale data) as cemdata_<budget>
+#   SKIP       run names to leave out, space-separated (e.g. "select_176 cem_176", which session 40 ran)
 # Each budget runs select with K = budget and CEM (V-JEPA 2-AC's scheme, jvf.planners.cem defaults) with
 # K x iterations = budget. Guided with K candidates and 10 flow steps costs 11 K rollouts: 176 is guided K = 16 and
 # 704 is guided K = 64 (experiments/gpu_guided_sweep.sh). JSONs: $OUT/rq2_drawer_<planner>_<budget>_seed<SEED>.json,
 # saved after every batch; all output goes to one log, $OUT/rq2_drawer_seed<SEED>.log (a call returns 8 files).
 BUDGETS=${BUDGETS:-64,176,704}; SEED=${SEED:-1}; EPISODES=${EPISODES:-100}; LIMIT_S=${LIMIT_S:-110}
+CEM_SCALES=${CEM_SCALES:-vjepa2,data}; SKIP=${SKIP:-}
 . experiments/gpu_lib.sh
 declare -A CEM=([64]="16 4" [176]="16 11" [704]="64 11")  # budget -> CEM population K, iterations
 LOG="$OUT/rq2_drawer_seed$SEED.log"
 run() { local name=$1 t0=$SECONDS rc; shift
+  case " $SKIP " in *" $name "*) echo "[$TAG] $name skipped"; return;; esac
   echo "=== $name: $*" >> "$LOG"
   timeout "$LIMIT_S" python3 -m experiments.closed_loop --ckpt checkpoints/drawer --env drawer --episodes "$EPISODES" \
     --batch 50 --seed "$SEED" --text-table .jvf_text/minilm_table.npz --out "$OUT/rq2_drawer_${name}_seed$SEED.json" \
@@ -24,5 +29,8 @@ for b in ${BUDGETS//,/ }; do
   [ -n "${CEM[$b]+set}" ] || { echo "[$TAG] unknown budget $b; known: ${!CEM[*]}"; exit 2; }
   read -r ck ci <<< "${CEM[$b]}"
   run "select_$b" --planners select --K "$b"
-  run "cem_$b" --planners cem --K "$ck" --cem-iterations "$ci"
+  for sc in ${CEM_SCALES//,/ }; do
+    case $sc in vjepa2) n=cem;; data) n=cemdata;; *) echo "[$TAG] unknown CEM scale $sc; known: vjepa2, data"; exit 2;; esac
+    run "${n}_$b" --planners cem --K "$ck" --cem-iterations "$ci" --cem-scale "$sc"
+  done
 done

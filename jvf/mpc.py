@@ -32,6 +32,7 @@ from jvf import planners
 
 Array = jax.Array
 PLANNERS = ("select", "guided", "cem")
+CEM_SCALES = ("vjepa2", "data")  # planner_config's cem_scale
 
 
 class AgentError(ValueError):
@@ -80,12 +81,14 @@ def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, g
                    objective: str = "terminal", candidate_batch: int | None = None,
                    guide_schedule: str = GUIDE_SCHEDULE,
                    guide_dims: str = "all", at_clean_estimate: bool = False, disagreement_penalty: float = 0.0,
-                   guide_score: str | None = None, trust_radius: float | None = None):
+                   guide_score: str | None = None, trust_radius: float | None = None,
+                   cem_scale: str = "vjepa2", action_stats: tuple | None = None):
     """The default config of each planner at horizon H (CEM: V-JEPA 2-AC's scheme with the value objective).
     Guided only: candidate_batch (candidates guided at once, a memory bound), guide_schedule (jvf.flow.AlphaSchedule
     kind with scale ``guidance``), guide_dims, at_clean_estimate, guide_score (None: GUIDE_SCORE with the terminal
     objective, "logit" with the others), trust_radius; see GuidedConfig. disagreement_penalty: select and
-    guided (both guidance and selection)."""
+    guided (both guidance and selection). CEM only: cem_scale "vjepa2" (V-JEPA 2-AC's std and bounds) or "data"
+    (``cem.data_scaled`` with action_stats = (mean [7], std [7]) of the training actions)."""
     if planner == "select":
         return planners.SelectConfig(K=K, H=H, objective=objective, disagreement_penalty=disagreement_penalty)
     if planner == "guided":
@@ -99,7 +102,14 @@ def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, g
                                      at_clean_estimate=at_clean_estimate, disagreement_penalty=disagreement_penalty,
                                      guide_score=guide_score, trust_radius=trust_radius)
     if planner == "cem":
-        return planners.CEMConfig(K=K, H=H, iterations=iterations, elites=max(1, K // 8), objective=objective)
+        cfg = planners.CEMConfig(K=K, H=H, iterations=iterations, elites=max(1, K // 8), objective=objective)
+        if cem_scale == "vjepa2":
+            return cfg
+        if cem_scale != "data":
+            raise AgentError(f"unknown cem_scale {cem_scale!r}; choose one of {', '.join(CEM_SCALES)}")
+        if action_stats is None:
+            raise AgentError("cem_scale 'data' needs action_stats (mean, std) of the training actions")
+        return planners.cem.data_scaled(cfg, *action_stats)
     raise AgentError(f"unknown planner {planner!r}; choose one of {', '.join(PLANNERS)}")
 
 
@@ -115,6 +125,8 @@ def load_agent(ckpt_dir: str | Path, planner: str = "select", *, K: int = 64, fl
     v_params, vcfg = pipeline.load_stage(ckpt_dir, "value")
     f_params, fcfg = pipeline.load_stage(ckpt_dir, "prior")
     models = planners.from_jvf(wm_params, wcfg, v_params, vcfg, f_params, fcfg, flow_steps=flow_steps)
+    if kw.get("cem_scale") == "data":  # the dataset's action statistics, as the prior's normaliser holds them
+        kw["action_stats"] = tuple(np.asarray(f_params["norm"][k], np.float64) for k in ("mean", "std"))
     cfg = planner_config(planner, fcfg.H, K=K, objective=objective, **kw)
     return Agent(enc.frozen(enc_params, ecfg), models, cfg, planner, camera=checkpoint_camera(ckpt_dir))
 

@@ -197,6 +197,20 @@ def test_episode_outcomes_own_count_is_the_reported_success(result):
     assert out["same_task_other"] == 0  # a drawer scene has one drawer instruction
 
 
+def test_planner_config_cem_scale():
+    """cem_scale 'vjepa2' is V-JEPA 2-AC's CEM; 'data' scales it to the given action statistics; errors are refused."""
+    v = mpc.planner_config("cem", 10, K=16, iterations=11)
+    assert (v.K, v.iterations, v.elites, v.init_std[0], v.xyz_clip) == (16, 11, 2, 0.05, 0.05)
+    stats = (np.zeros(7), np.full(7, 0.01))
+    d = mpc.planner_config("cem", 10, K=16, iterations=11, cem_scale="data", action_stats=stats)
+    assert d.init_std == (0.01,) * 7 and d.xyz_clip is None
+    np.testing.assert_allclose(d.action_high, 0.03)
+    with pytest.raises(mpc.AgentError, match="needs action_stats"):
+        mpc.planner_config("cem", 10, cem_scale="data")
+    with pytest.raises(mpc.AgentError, match="unknown cem_scale 'wide'; choose one of vjepa2, data"):
+        mpc.planner_config("cem", 10, cem_scale="wide")
+
+
 def test_planner_config_passes_the_guided_options_through():
     cfg = mpc.planner_config("guided", 10, K=8, guide_score="log_prob", trust_radius=0.2, guide_schedule="constant",
                              guidance=0.001)

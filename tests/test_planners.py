@@ -169,6 +169,32 @@ def test_cem_momentum_blends_per_dimension():
     np.testing.assert_allclose(np.asarray(c1[:, 6]), np.asarray(c0[:, 6]), atol=1e-6)
 
 
+def test_cem_data_scaled_searches_within_the_data_bounds():
+    """cem.data_scaled: init_std = the data's per-dimension std, bounds |mean| + 3 std cut at action_high, per
+    dimension (xyz_clip None). The clip maps a far point onto those bounds, and the planned chunk keeps within them,
+    though the toy optimum (0.2, -0.1 per step) lies beyond them."""
+    mean = (0.0, 0.01, 0.0, 0.0, 0.0, 0.0, -0.02)
+    std = (0.02, 0.001, 0.01, 0.005, 0.005, 0.05, 0.1)
+    cfg = cem.data_scaled(P.CEMConfig(K=64, iterations=3, elites=8, objective="terminal", H=H), mean, std)
+    hi = np.array([0.05, 0.013, 0.03, 0.015, 0.015, 0.15, 0.32])  # min(action_high, |mean| + 3 std)
+    np.testing.assert_allclose(cfg.action_high, hi, rtol=1e-6)
+    assert cfg.init_std == std and cfg.xyz_clip is None
+    assert P.CEMConfig().xyz_clip == common.ACTION_HIGH[0]  # the V-JEPA 2-AC default is unchanged
+    chunk, _, info = cem.plan(cfg, MODELS, cem.init_state(cfg), OBS, TARGET, KEY)
+    far = np.asarray(cem._clip(cfg, jnp.asarray(hi, jnp.float32) * 10.0))  # rotation is fixed at 0
+    np.testing.assert_allclose(far[[0, 1, 2, 6]], hi[[0, 1, 2, 6]], rtol=1e-6)
+    assert np.all(np.abs(np.asarray(chunk)) <= hi + 1e-7)
+    assert float(jnp.max(jnp.abs(chunk[:, 1]))) <= 0.013 + 1e-7  # y: bound 0.013, far below the xyz default 0.05
+    assert np.isfinite(float(info["chosen_score"]))
+    for bad, match in (((0.0,) * 7, "std > 0"), ((float("nan"),) * 7, "finite"), ((0.1,) * 3, "7 numbers")):
+        with pytest.raises(ValueError, match=match):
+            cem.data_scaled(cfg, mean, bad)
+    with pytest.raises(ValueError, match="n_std"):
+        cem.data_scaled(cfg, mean, std, n_std=0.0)
+    with pytest.raises(ValueError, match="action_high must be > 0"):
+        P.CEMConfig(action_high=(0.05,) * 6 + (0.0,))
+
+
 def test_select_beats_prior_and_nears_optimum(runs):
     chunk, _, info = runs["sel"]
     assert err(chunk) < 0.2, err(chunk)

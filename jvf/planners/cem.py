@@ -9,8 +9,10 @@ min_std. The returned chunk is the final mean (clipped).
 The defaults are V-JEPA 2-AC's scheme (facebookresearch/vjepa2, notebooks/utils/mpc_utils.py, ``cem``): the std
 starts at maxnorm = 0.05 in xyz and at 1 on the gripper (whose action, there as here, is a delta of an opening or
 closedness in [0, 1]); the momenta are 0.25 (mean) and 0.95 (std) in xyz, 0.15 and 0.15 on the gripper.
-``init_std``, ``momentum_mean`` and ``momentum_std`` take one number for every dimension or a 7-tuple. Remaining
-differences from it: gripper clipped to +-action_high[6] (theirs +-0.75), a min_std floor, no rounding of small
+``init_std``, ``momentum_mean``, ``momentum_std`` and ``action_high`` take one number for every dimension or a
+7-tuple. ``data_scaled`` gives the variant at the training data's action scale (init_std = its per-dimension std,
+bounds |mean| + 3 std; ``--cem-scale data`` in ``experiments.closed_loop``). Remaining differences from it: gripper
+clipped to +-action_high[6] (theirs +-0.75), a min_std floor, no rounding of small
 gripper means, ``elites`` is set by the caller (theirs 10 of 100 samples; ``jvf.mpc.planner_config`` uses K / 8).
 Until session 40 the defaults were one std of 0.05 for all dimensions and momenta of 0, which left the gripper
 command nearly fixed at its initial mean; results of that time record it in their ``planner_config``.
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import numbers
 
 import jax
@@ -60,7 +63,7 @@ class CEMConfig:
     momentum_std: float | tuple = VJEPA2_MOMENTUM_STD
     init_std: float | tuple = VJEPA2_INIT_STD
     min_std: float = 1e-4
-    xyz_clip: float = common.ACTION_HIGH[0]
+    xyz_clip: float | None = common.ACTION_HIGH[0]  # None: the first three of action_high
     fix_rotation: bool = True
     objective: str = "image"
     H: int = 8
@@ -77,10 +80,27 @@ class CEMConfig:
             object.__setattr__(self, name, per_dim(getattr(self, name), name))
         if not all(0.0 <= m < 1.0 for m in self.momentum_mean + self.momentum_std):
             raise ValueError("momenta must be in [0, 1)")
-        if min(self.init_std) <= 0 or self.min_std < 0 or self.xyz_clip <= 0:
+        if min(self.init_std) <= 0 or self.min_std < 0 or (self.xyz_clip is not None and self.xyz_clip <= 0):
             raise ValueError("init_std and xyz_clip must be > 0, min_std >= 0")
-        if len(self.action_high) != common.ACTION_DIM:
-            raise ValueError(f"action_high must have {common.ACTION_DIM} entries")
+        object.__setattr__(self, "action_high", per_dim(self.action_high, "action_high"))
+        if min(self.action_high) <= 0:
+            raise ValueError(f"action_high must be > 0 in every dimension, got {self.action_high}")
+
+
+def data_scaled(cfg: CEMConfig, mean, std, n_std: float = 3.0) -> CEMConfig:
+    """CEM at the data's action scale: ``cfg`` with init_std = the dataset's per-dimension action std and the bounds
+    cut to |mean| + n_std * std (never beyond cfg.action_high); xyz_clip is then taken from those bounds.
+
+    mean, std [7]: per-dimension statistics of the training actions, e.g. the flow prior's normaliser
+    (``params["norm"]``), which ``jvf.flow.fit_normalizer`` fits to the dataset's chunks. V-JEPA 2-AC's maxnorm of 0.05
+    is a bound on its own data's actions; this variant puts CEM's search where the world model and the value were
+    trained, as the flow prior's samples are.
+    """
+    mean, std = per_dim(mean, "mean"), per_dim(std, "std")
+    if not n_std > 0 or min(std) <= 0 or not all(map(math.isfinite, mean + std)):
+        raise ValueError(f"need finite statistics, std > 0 and n_std > 0; got std={std}, n_std={n_std}")
+    hi = tuple(min(h, abs(m) + n_std * s) for h, m, s in zip(cfg.action_high, mean, std))
+    return dataclasses.replace(cfg, init_std=std, action_high=hi, xyz_clip=None)
 
 
 def init_state(cfg: CEMConfig) -> dict:
@@ -89,7 +109,7 @@ def init_state(cfg: CEMConfig) -> dict:
 
 def _bounds(cfg: CEMConfig) -> Array:
     hi = jnp.asarray(cfg.action_high, jnp.float32)
-    return hi.at[:3].set(cfg.xyz_clip)  # [7]
+    return hi if cfg.xyz_clip is None else hi.at[:3].set(cfg.xyz_clip)  # [7]
 
 
 def _clip(cfg: CEMConfig, u: Array) -> Array:
