@@ -1,0 +1,52 @@
+"""experiments.rq2_table on hand-made closed_loop JSONs: rows per run and budget, pooled counts, Fisher's test against
+select at the same budget, the chosen-plan columns, cut runs and refused folders."""
+from __future__ import annotations
+
+import json
+
+from scipy import stats
+
+from experiments import rq2_table as rt
+from jvf.evaluate import wilson
+
+PLANS = {"plans": 30, "chosen_success_prob_mean": 0.9, "executed_abs_xyz_mean": 0.034,
+         "executed_abs_gripper_mean": 0.25}
+
+
+def _write(folder, run, budget, seed, k, n, *, complete=True, plans=None):
+    res = {"successes": k, "episodes": n, "mean_steps": 30.0, "complete": complete, "iteration_ms_mean": 100.0}
+    if plans is not None:
+        res["chosen_plans"] = plans
+    doc = {"provenance": {"device": "NVIDIA H200"}, "results": {rt.PLANNER[run]: res}}
+    (folder / f"rq2_drawer_{run}_{budget}_seed{seed}.json").write_text(json.dumps(doc))
+
+
+def test_table_rows_pool_and_fisher(tmp_path):
+    for seed, (ks, kc) in enumerate(((99, 3), (97, 1)), start=1):
+        _write(tmp_path, "select", 176, seed, ks, 100)
+        _write(tmp_path, "cem", 176, seed, kc, 100, plans=PLANS)
+    _write(tmp_path, "cemdata", 176, 1, 2, 50, complete=False)  # cut: listed, no test, not pooled
+    _write(tmp_path, "select", 64, 1, 90, 100)
+    (tmp_path / "rq2_drawer_cpu_diag_cem_176.json").write_text("{}")  # not a run name: ignored
+    out = rt.table(rt.load(tmp_path))
+    lines = out.splitlines()
+    assert lines[2].startswith("| select | 64 | 1 | 90/100 |")  # budgets in order, select first
+    seed2 = next(ln for ln in lines if ln.startswith("| cem | 176 | 2 |"))
+    assert f"| {stats.fisher_exact([[1, 99], [97, 3]]).pvalue:.2g} |" in seed2
+    assert "| 0.900 | 0.034 / 0.250 |" in seed2 and "100.0 (NVIDIA H200)" in seed2
+    pooled = next(ln for ln in lines if ln.startswith("| **cem** | 176 |"))
+    assert "| pooled 1,2 | **4/200** |" in pooled
+    lo, hi = wilson(4, 200)
+    assert f"{lo:.3f}-{hi:.3f}" in pooled
+    assert f"| {stats.fisher_exact([[4, 196], [196, 4]]).pvalue:.2g} |" in pooled
+    cut = next(ln for ln in lines if ln.startswith("| cemdata | 176 | 1 |"))
+    assert "2/50 (cut)" in cut and cut.endswith("|  |")
+    assert not any(ln.startswith("| **cemdata**") for ln in lines)
+
+
+def test_bad_folders_are_refused(tmp_path, capsys):
+    assert rt.main([str(tmp_path)]) == 2
+    assert "no rq2_" in capsys.readouterr().err
+    (tmp_path / "rq2_drawer_cem_64_seed1.json").write_text(json.dumps({"results": {"select": {}}}))
+    assert rt.main([str(tmp_path)]) == 2
+    assert "not a closed_loop result of planner 'cem'" in capsys.readouterr().err
