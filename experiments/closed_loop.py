@@ -74,6 +74,17 @@ def summary_means(tot: dict) -> dict:
             "executed_abs_gripper_mean": mean("gripper_abs_sum", "actions")}
 
 
+def chosen_plans(tot: dict, image_goal: bool) -> dict:
+    """summary_means, but for an image-goal planner (cem-image), whose score is -L1 to the goal latent and not a
+    success logit, only the mean score and the executed commands."""
+    m = summary_means(tot)
+    if not image_goal:
+        return m
+    return {"plans": m["plans"], "chosen_image_score_mean": m["chosen_logit_mean"],
+            "executed_abs_xyz_mean": m["executed_abs_xyz_mean"],
+            "executed_abs_gripper_mean": m["executed_abs_gripper_mean"]}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.closed_loop", description=__doc__.split("\n")[0])
     ap.add_argument("--ckpt", required=True)
@@ -137,7 +148,7 @@ def main(argv=None) -> int:
 
     for planner in [p for p in args.planners.split(",") if p]:
         kw = {"disagreement_penalty": args.disagreement_penalty} if planner in ("select", "guided") else {}
-        if planner == "cem":
+        if planner in ("cem", "cem-image"):
             kw.update(iterations=args.cem_iterations, cem_scale=args.cem_scale)
         if planner == "guided":
             kw.update(guidance=args.guidance, candidate_batch=args.candidate_batch, guide_schedule=args.guide_schedule,
@@ -153,6 +164,7 @@ def main(argv=None) -> int:
         succ, steps, iters = [], [], []
         outcomes = {}  # summed mpc.episode_outcomes over the batches
         plans = {}  # summed plan_summary over the batches
+        goals_reached = 0  # cem-image: episodes whose goal image shows the instruction met (the expert reached it)
         t0 = time.perf_counter()
         done = 0
         while done < args.episodes:
@@ -172,6 +184,8 @@ def main(argv=None) -> int:
                 outcomes[name] = outcomes.get(name, 0) + v
             for name, v in plan_summary(res, args.execute).items():
                 plans[name] = plans.get(name, 0) + v
+            if "goal" in res:
+                goals_reached += int(np.sum(res["goal"]["reached"]))
             done += n
             k = int(np.sum(succ))
             lo, hi = evaluate.wilson(k, len(succ))
@@ -182,8 +196,9 @@ def main(argv=None) -> int:
                                 "batch": args.batch, "K": args.K, "execute": args.execute,
                                 "wm_rollouts_per_plan": rollouts_per_plan(agent.planner_cfg),
                                 "planner_config": repr(agent.planner_cfg), "complete": done >= args.episodes,
-                                "outcomes": dict(outcomes), "chosen_plans": summary_means(plans),
-                                "max_replans": args.max_replans}
+                                "outcomes": dict(outcomes), "chosen_plans": chosen_plans(plans, runner.image_goal),
+                                "max_replans": args.max_replans,
+                                **({"goal_images_reached": goals_reached} if runner.image_goal else {})}
             save()
         print(f"[jvf] {planner}: {k}/{len(succ)} = {k / len(succ):.3f} (95% CI {lo:.3f}-{hi:.3f}); episodes in which "
               f"another instruction of the task held: {outcomes['same_task_other']} ({outcomes['same_task_other_only']} "

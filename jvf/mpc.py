@@ -10,6 +10,12 @@ count or length.
 The agent sees only pixels, the proprioceptive state s_t and the instruction's MiniLM embedding c; success is judged
 by the env's predicate for the episode's sampled instruction.
 
+Planner "cem-image" is baseline B1, V-JEPA 2-AC's image-goal CEM: it minimises ||z_hat_H - z_g||_1 and reads no
+language. Its goal image is made per episode from the episode's own reset state: the scripted expert of the episode's
+instruction (``envs.experts``, nominal noise) runs until the instruction holds (or ``MPCConfig.goal_steps`` pass), and
+the camera frame of that state, encoded by the frozen encoder, is z_g [N, D]. This is one more compiled program
+(``Runner.goal``). The result records whether the expert reached the goal (``goal_reached``) and when.
+
     agent = load_agent("checkpoints/drawer", planner="select", K=64)
     runner = Runner(envs.make("drawer"), agent, MPCConfig())
     result = runner.run(jax.random.key(0), episodes=8, language_split="heldout_paraphrase")
@@ -31,7 +37,7 @@ from jvf import encoder as enc
 from jvf import planners
 
 Array = jax.Array
-PLANNERS = ("select", "guided", "cem")
+PLANNERS = ("select", "guided", "cem", "cem-image")  # cem-image: B1, CEM on the image-goal energy (no language)
 CEM_SCALES = ("vjepa2", "data")  # planner_config's cem_scale
 
 
@@ -44,10 +50,13 @@ class MPCConfig:
     execute: int = 1  # actions of each planned chunk run before re-planning (V-JEPA 2-AC runs 1)
     image_size: int = 64
     camera: str | None = None  # None: the agent's camera (the one its encoder was trained on)
+    goal_steps: int | None = None  # cem-image: expert steps allowed to reach the goal image (None: the env's length)
 
     def __post_init__(self):
         if self.execute < 1:
             raise ValueError(f"execute must be >= 1, got {self.execute}")
+        if self.goal_steps is not None and self.goal_steps < 1:
+            raise ValueError(f"goal_steps must be >= 1, got {self.goal_steps}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,7 +110,8 @@ def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, g
                                      candidate_batch=candidate_batch, guide_dims=guide_dims,
                                      at_clean_estimate=at_clean_estimate, disagreement_penalty=disagreement_penalty,
                                      guide_score=guide_score, trust_radius=trust_radius)
-    if planner == "cem":
+    if planner in ("cem", "cem-image"):
+        objective = "image" if planner == "cem-image" else objective
         cfg = planners.CEMConfig(K=K, H=H, iterations=iterations, elites=max(1, K // 8), objective=objective)
         if cem_scale == "vjepa2":
             return cfg
@@ -183,6 +193,53 @@ class Runner:
         self.plan_fn = planners.make_planner(agent.planner_cfg)
         self._reset = jax.jit(jax.vmap(env.reset))
         self._step = jax.jit(self._step_impl)
+        self._goal = jax.jit(self._goal_impl)
+        self.image_goal = getattr(agent.planner_cfg, "objective", None) == "image"
+
+    def _goal_impl(self, encoder, states, key, goal_steps):
+        """B1's goal images. states: E reset states; goal_steps [] int32 (traced, so that one program serves every
+        length); -> (z_g [E, N, D], frames [E, h, w, 3] u8, reached [E] bool, steps [E] int32). The scripted expert
+        runs from each state; an episode freezes once its instruction holds (or it diverges), the loop stops when all
+        are frozen or after goal_steps steps, and the frame of each last state is encoded."""
+        from envs import experts
+
+        E = states.obs.shape[0]
+        # the goal run gets its own time limit, so that success can register up to step goal_steps
+        states = states.replace(info=dict(states.info, episode_steps=jnp.full((E,), goal_steps, jnp.int32)))
+        k_init, k_act = jax.random.split(key)
+        pstates = jax.vmap(experts.expert_init)(jax.random.split(k_init, E))
+        act = jax.vmap(lambda st, ps, k: experts.expert_act(self.env, st, ps, k))
+
+        def frozen(st):  # [E]
+            return st.info["success"] | st.info["diverged"]
+
+        def cond(carry):
+            i, st, _ = carry
+            return (i < goal_steps) & ~jnp.all(frozen(st))
+
+        def body(carry):
+            i, st, ps = carry
+            a, ps_new = act(st, ps, jax.random.split(jax.random.fold_in(k_act, i), E))  # a [E, 7]
+            new = jax.vmap(self.env.step)(st, a)
+            f = frozen(st)
+
+            def keep(n, o):
+                return jnp.where(f.reshape((-1,) + (1,) * (n.ndim - 1)), o, n)
+
+            return i + 1, jax.tree_util.tree_map(keep, new, st), jax.tree_util.tree_map(keep, ps_new, ps)
+
+        _, states, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), states, pstates))
+        frames = jax.vmap(self.renderer.render)(states)  # [E, h, w, 3] u8
+        reached = states.info["success"] & ~states.info["diverged"]
+        return encoder.encode_batch(frames), frames, reached, states.info["step"]
+
+    def goal(self, states, key: Array) -> dict:
+        """B1's goal images for E reset states (see _goal_impl) -> {"z": [E, N, D], "frames", "reached", "steps"}."""
+        G = int(self.cfg.goal_steps or self.env.episode_steps)
+        z, frames, reached, steps = self._goal(self.agent.encoder, states, key, jnp.int32(G))
+        z, frames, reached, steps = jax.device_get((z, frames, reached, steps))
+        return {"z": np.asarray(z), "frames": np.asarray(frames), "reached": np.asarray(reached),
+                "steps": np.asarray(steps)}
 
     def _step_impl(self, encoder, models, states, pstates, c, key):
         """One MPC iteration for E episodes. c [E, 384]; -> (states, pstates, record)."""
@@ -230,6 +287,8 @@ class Runner:
         texts: optional list of instruction texts (one per episode) replacing the rendered ones (the env's sampled
         spec still decides success, unless ``specs`` [E, 3] replaces it). text_embed: texts -> [E, 384] (default:
         MiniLM). on_step(i, record_np, dt_s) is called after each MPC iteration with the host copy of its record.
+        With an image-goal planner (cem-image) the goal is the expert's goal image of each episode, not the text
+        (which is still rendered and logged); the result then has "goal" (``Runner.goal``'s dict).
         """
         from jvf import language
 
@@ -252,7 +311,14 @@ class Runner:
         texts = [language.validate_instruction(t) for t in texts]
         if len(texts) != episodes:
             raise AgentError(f"{len(texts)} instruction texts for {episodes} episodes")
-        c = jnp.asarray((text_embed or language.embed)(texts), jnp.float32)  # [E, 384]
+        goal = None
+        if self.image_goal:  # B1: the goal latent of each episode, from its own reset state; the key is kept apart
+            print(f"[jvf] making the goal images: the scripted expert from each of the {episodes} reset state(s) "
+                  f"(compiles one more program the first time)", flush=True)
+            goal = self.goal(states, jax.random.fold_in(key, 7))
+            c = jnp.asarray(goal["z"], jnp.float32)  # [E, N, D]
+        else:
+            c = jnp.asarray((text_embed or language.embed)(texts), jnp.float32)  # [E, 384]
         pstates = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (episodes,) + x.shape),
                                          planners.init_state(self.agent.planner_cfg))
         T = int(self.env.episode_steps)
@@ -278,7 +344,8 @@ class Runner:
                 "bowl_colors": wcol, "records": records, "iteration_seconds": latencies,
                 "final_state_s": np.asarray(final.obs),
                 "reset_keys": np.asarray(jax.random.key_data(self.episode_keys(k_reset, episodes))),  # [E, 2]
-                "spec_override": specs is not None, "camera": self.camera}
+                "spec_override": specs is not None, "camera": self.camera,
+                **({"goal": goal} if goal is not None else {})}
 
 
 def episode_outcomes(result: dict) -> dict:

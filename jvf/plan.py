@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-PLANNERS = ("select", "guided", "cem")
+PLANNERS = ("select", "guided", "cem", "cem-image")  # jvf.mpc.PLANNERS, kept here so --help needs no jax import
 GUIDE_SCORES = ("logit", "log_prob")  # jvf.planners.guided.GUIDE_SCORES, kept here so --help needs no jax import
 EXIT_USAGE, EXIT_MISSING = 2, 2
 CHECKPOINT_ROOT = Path(__file__).resolve().parent.parent / "checkpoints"
@@ -165,9 +165,11 @@ def run_cli(args) -> int:
           f"{args.episodes} episode(s)); on a CPU this takes a few minutes the first time, then it is cached", flush=True)
     t_start = time.perf_counter()
 
+    what = "chosen score (-L1 to the goal latent)" if runner.image_goal else "chosen value"
+
     def on_step(i, rec, dt):
         t = i * args.h
-        msg = f"  t={t:3d}/{T}  {dt * 1e3:7.0f} ms  chosen value {float(np.max(rec['scores'][0])):+.3f}"
+        msg = f"  t={t:3d}/{T}  {dt * 1e3:7.0f} ms  {what} {float(np.max(rec['scores'][0])):+.3f}"
         if i == 0:
             msg += "  (includes compilation)"
         print(msg, flush=True)
@@ -175,6 +177,11 @@ def run_cli(args) -> int:
     res = runner.run(key, args.episodes, language_split=args.language_split, texts=texts, specs=specs,
                      on_step=on_step, max_replans=-(-T // args.h))  # T: the env's length or --max-steps
     for e in range(args.episodes):
+        if "goal" in res:  # B1 plans to a goal image, not to the text
+            g = res["goal"]
+            print(f"[jvf] episode {e}: goal image from the scripted expert, which "
+                  f"{'reached the instruction' if g['reached'][e] else 'did NOT reach the instruction'} in "
+                  f"{int(g['steps'][e])} steps", flush=True)
         print(f"[jvf] episode {e}: {'SUCCESS' if res['success'][e] else 'failure'} after {int(res['steps'][e])} steps"
               f"  instruction: {res['texts'][e]!r}", flush=True)
     for p in paths:
