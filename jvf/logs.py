@@ -30,6 +30,8 @@ topic             schema                      content
 ``/plan``         ``jvf.PlanInfo``            ``t``, planner, candidate_values, chosen, predicted_values,
                                               latency_ms
 ``/warning``      ``jvf.Warning``             ``t``, message, optional code
+``/goal/image``   ``foxglove.CompressedImage`` B1's goal image (planner cem-image): as ``/camera/image``, frame_id
+                                              "goal", at the time of the instruction
 ================  ==========================  ==================================================================
 
 Time. Message ``log_time`` and ``publish_time`` are SIMULATED time in integer nanoseconds: step ``t`` is logged at
@@ -309,7 +311,9 @@ TOPIC_SCHEMAS: dict[str, str] = {
     "/success": "jvf.Success",
     "/plan": "jvf.PlanInfo",
     "/warning": "jvf.Warning",
+    "/goal/image": "foxglove.CompressedImage",
 }
+IMAGE_TOPICS = ("/camera/image", "/goal/image")  # decoded into LogMessage.image
 
 # ----------------------------------------------------------------------------------------------------------------
 # Small helpers
@@ -679,6 +683,16 @@ class EpisodeLogWriter:
         t = self._last_t or 0
         self._commit([("/instruction", t * self._dt_ns, _dumps(payload, "/instruction"))])
 
+    def write_goal_image(self, image: Any) -> None:
+        """Logs the goal image of an image-goal planner (B1), uint8 [H, W, 3] matching ``info['image_size']``, at the
+        time of the last step written (0 before the first)."""
+        self._check_open()
+        png = _png(image, self.info["image_size"], "/goal/image")
+        time_ns = (self._last_t or 0) * self._dt_ns
+        img = {"timestamp": self._stamp(time_ns), "frame_id": "goal", "data": base64.b64encode(png).decode("ascii"),
+               "format": "png"}
+        self._commit([("/goal/image", time_ns, _dumps(img, "/goal/image"))])
+
     def write_step(self, t: int, *, state: Any, action: Any = None, image: Any = None,
                    success: bool | Mapping[str, Any] | None = None, plan: Mapping[str, Any] | None = None,
                    warning: str | Mapping[str, Any] | None = None, reward: float | None = None,
@@ -818,7 +832,7 @@ class EpisodeLogWriter:
 @dataclasses.dataclass(frozen=True)
 class LogMessage:
     """One decoded message. ``data`` is the decoded JSON object; ``image`` the decoded frame (uint8 [H, W, 3]) on
-    ``/camera/image``, else None."""
+    ``/camera/image`` and ``/goal/image``, else None."""
 
     topic: str
     log_time: int  # ns of simulated time
@@ -896,6 +910,11 @@ class EpisodeLog:
     def actions(self) -> np.ndarray:
         """Every logged action, float32 [T_a, 7] (``steps('/action')`` gives their t)."""
         return np.asarray([m.data["a"] for m in self.topic("/action")], np.float32).reshape(-1, ACTION_DIM)
+
+    def goal_image(self) -> np.ndarray | None:
+        """B1's goal image, uint8 [H, W, 3], or None when the log has none."""
+        msgs = self.topic("/goal/image")
+        return msgs[0].image if msgs else None
 
     def images(self) -> np.ndarray:
         """Every camera frame, uint8 [N, H, W, 3] (N may be 0)."""
@@ -1057,7 +1076,7 @@ class _Parser:
             data = json.loads(payload, parse_constant=_refuse_constant)
             if not isinstance(data, dict):
                 raise ValueError(f"expected a JSON object, got {type(data).__name__}")
-            image = _decode_image(data) if topic == "/camera/image" else None
+            image = _decode_image(data) if topic in IMAGE_TOPICS else None
         except Exception as e:  # untrusted bytes: any decoding failure is a damaged message, never a crash
             self.problem(offset, f"message on {topic} cannot be decoded ({type(e).__name__}: {e}); skipped")
             return

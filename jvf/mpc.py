@@ -406,10 +406,15 @@ def write_episode_logs(result: dict, out_dir: str | Path, *, env_name: str, spli
                 "image_size": [image_size, image_size], "camera": result.get("camera", "front"), "source": "plan",
                 "planner": planner, "execute": execute,
                 "episode_index": start_index + e, "batch_episodes": E, "batch_index": e}
+        goal = result.get("goal")
+        if goal is not None:  # B1: whether the scripted expert reached the instruction in the goal image, and when
+            info.update(goal_reached=bool(goal["reached"][e]), goal_steps=int(goal["steps"][e]))
         with logs.EpisodeLogWriter(path, info=info, force=force) as w:
             w.write_instruction({"task": task, "spec": [int(x) for x in spec],
                                  "a_color": COLOR_NAMES[int(result["block_colors"][e][spec[1]])],
                                  "b_color": COLOR_NAMES[int(b_col)]}, result["texts"][e])
+            if goal is not None:
+                w.write_goal_image(goal["frames"][e])
             t = 0
             for i, rec in enumerate(recs):
                 if rec["done_before"][e]:

@@ -71,6 +71,8 @@ def summary(log: EpisodeLog) -> dict[str, Any]:
         "planner": plans[0].data.get("planner") if plans else None,
         "mean_latency_ms": float(np.mean(latencies)) if latencies else None,
         "warnings": [m.data.get("message") for m in log.topic("/warning")],
+        "goal_image": bool(log.topic("/goal/image")),
+        "goal_reached": info.get("goal_reached"),  # B1: the scripted expert reached the instruction in the goal image
         "diverged": any(bool(m.data.get("diverged")) for m in log.topic("/state")),
         "topics": log.topic_counts(),
         "schemas": {t: c.schema_name for t, c in log.channels.items()},
@@ -97,6 +99,9 @@ def format_summary(s: dict[str, Any]) -> str:
     if s["planner"] is not None:
         lat = "n/a" if s["mean_latency_ms"] is None else f"{s['mean_latency_ms']:.1f} ms"
         lines.append(f"planner:      {s['planner']} (mean latency {lat})")
+    if s.get("goal_image"):
+        reached = {True: "reached", False: "did NOT reach", None: "n/a"}[s.get("goal_reached")]
+        lines.append(f"goal image:   yes, on /goal/image (the scripted expert {reached} the instruction in it)")
     if s["diverged"]:
         lines.append("diverged:     yes (a State message has diverged=true)")
     if s["warnings"]:
@@ -131,6 +136,18 @@ def save_frame(log: EpisodeLog, index: int, out: str | Path) -> Path:
         raise ReplayError(f"frame {index} is out of range: {log.path!r} has {n} camera frames (valid: 0..{n - 1})")
     out = Path(out)
     Image.fromarray(frames[index]).save(out, format="PNG")
+    return out
+
+
+def save_goal_image(log: EpisodeLog, out: str | Path) -> Path:
+    """Saves the goal image of an image-goal (B1, cem-image) episode as a PNG."""
+    from PIL import Image
+
+    goal = log.goal_image()
+    if goal is None:
+        raise ReplayError(f"{log.path!r} has no goal image on /goal/image (only cem-image episodes have one)")
+    out = Path(out)
+    Image.fromarray(goal).save(out, format="PNG")
     return out
 
 
@@ -244,6 +261,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--video", metavar="OUT", help="export the camera stream to OUT.gif or OUT.mp4")
     p.add_argument("--frame", metavar="N", type=int, help="save camera frame N (0-based) as a PNG")
     p.add_argument("--frame-out", metavar="PNG", help="where --frame writes (default <log stem>_frame<N>.png)")
+    p.add_argument("--goal-image", metavar="PNG", help="save the goal image of a cem-image (B1) episode as a PNG")
     p.add_argument("--resim", action="store_true", help="re-execute the logged actions in MJX and compare states")
     p.add_argument("--tol", type=float, default=1e-3, help="--resim deviation above which the exit code is 3")
     p.add_argument("--allow-partial", action="store_true",
@@ -279,6 +297,8 @@ def main(argv: Sequence[str] | None = None, *, make_env: Callable[..., Any] | No
         if args.frame is not None:
             target = args.frame_out or f"{Path(args.file).stem}_frame{args.frame}.png"
             print(f"frame {args.frame} -> {save_frame(log, args.frame, target)}", file=out)
+        if args.goal_image:
+            print(f"goal image -> {save_goal_image(log, args.goal_image)}", file=out)
         if args.video:
             path = export_video(log, args.video)
             print(f"video ({len(log.topic('/camera/image'))} frames) -> {path}", file=out)

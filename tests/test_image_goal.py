@@ -76,3 +76,15 @@ def test_cli_cem_image_end_to_end(tiny_run, tmp_path, capsys):
     assert "chosen score (-L1 to the goal latent)" in out
     ep = logs.read_log(log)
     assert ep.error is None and ep.info["planner"] == "cem-image" and len(ep.topic("/plan")) == 1
+    assert logs.validate_schemas(ep) == []
+    goal = ep.goal_image()
+    assert goal is not None and goal.shape == ep.images()[0].shape
+    assert isinstance(ep.info["goal_reached"], bool) and 1 <= ep.info["goal_steps"] <= 60
+    from jvf import replay
+
+    assert "goal image:   yes, on /goal/image" in replay.format_summary(replay.summary(ep))
+    png = tmp_path / "goal.png"
+    assert replay.main([str(log), "--goal-image", str(png)]) == 0
+    from PIL import Image
+
+    np.testing.assert_array_equal(np.asarray(Image.open(png).convert("RGB")), goal)

@@ -161,7 +161,8 @@ def test_foxglove_schemas_and_validation(tmp_path):
     assert set(tf_schema["properties"]["translation"]["properties"]) == {"x", "y", "z"}
     assert set(tf_schema["properties"]["timestamp"]["properties"]) == {"sec", "nsec"}
     for topic, name in logs.TOPIC_SCHEMAS.items():
-        assert log.channels[topic].schema_name == name
+        if topic != "/goal/image":  # only image-goal (B1) episodes have one: test_goal_image_round_trip
+            assert log.channels[topic].schema_name == name
 
     m = log.topic("/camera/image")[0].data
     assert set(m) == {"timestamp", "frame_id", "data", "format"} and m["format"] == "png"
@@ -178,6 +179,33 @@ def test_foxglove_schemas_and_validation(tmp_path):
     assert any("/tf[2].rotation.w" in p for p in problems)
     assert any(p.startswith("/state: schema 'jvf.Wrong'") for p in problems)
     assert len(problems) == 3
+
+
+def test_goal_image_round_trip(tmp_path):
+    """B1's goal image: written after the instruction at time 0, read back exactly, schema-valid, and readable by the
+    mcap library; a goal image of the wrong size is refused before anything is written."""
+    from mcap.reader import make_reader
+
+    path = tmp_path / "ep.mcap"
+    states, _, images, _ = _episode_data(0)
+    goal = images[-1][::-1].copy()  # any frame of the episode's size
+    with EpisodeLogWriter(path, info=_info(seed=0)) as w:
+        w.write_instruction({"task": "open_drawer"}, "open the drawer")
+        with pytest.raises(logs.LogError, match="/goal/image has size"):
+            w.write_goal_image(goal[:-1])
+        w.write_goal_image(goal)
+        w.write_step(0, state=states[0], image=images[0])
+    log = read_log(path)
+    assert log.error is None and validate_schemas(log) == []
+    np.testing.assert_array_equal(log.goal_image(), goal)
+    msgs = log.topic("/goal/image")
+    assert len(msgs) == 1 and msgs[0].log_time == 0 and msgs[0].data["frame_id"] == "goal"
+    assert log.images().shape[0] == 1  # the camera stream does not include the goal
+    with open(path, "rb") as f:
+        topics = [ch.topic for _, ch, _ in make_reader(f, validate_crcs=True).iter_messages()]
+    assert topics.count("/goal/image") == 1
+    _write_episode(tmp_path / "plain.mcap")
+    assert read_log(tmp_path / "plain.mcap").goal_image() is None
 
 
 def test_the_mcap_library_reads_our_files(tmp_path):

@@ -128,6 +128,13 @@ def test_frame(episode, tmp_path, capsys):
     assert not bad.exists()
 
 
+def test_goal_image_missing_is_a_clear_error(episode, tmp_path, capsys):
+    path = episode[0]
+    out = tmp_path / "goal.png"
+    assert replay.main([str(path), "--goal-image", str(out)]) == 1
+    assert "has no goal image on /goal/image" in capsys.readouterr().err and not out.exists()
+
+
 def test_video_gif(episode, tmp_path):
     import imageio.v3 as iio
 
