@@ -3,7 +3,7 @@
     python -m experiments.rq2_table experiments/results/rq2_equal_compute_drawer_gpu
 
 Reads <dir>/rq2_<env>_<run>_<budget>_seed<S>.json (experiments.closed_loop output, one planner each; run is select,
-cem or cemdata) and prints one row per run, budget and seed, then a pooled row per run and budget over its complete
+cem, cemdata or cemimage, baseline B1) and prints one row per run, budget and seed, then a pooled row per run and budget over its complete
 seeds. Each row has the successes with the 95% Wilson interval, mean episode steps, ms per MPC iteration with the
 device that ran it, and what the chosen chunks were (``chosen_plans``: the value's mean predicted success of the chosen
 chunk, the mean |xyz| and |gripper| of the executed actions; blank for results written before it existed). Against
@@ -23,9 +23,9 @@ from scipy import stats
 
 from jvf.evaluate import wilson
 
-NAME = re.compile(r"^rq2_(?P<env>[a-z]+)_(?P<run>select|cem|cemdata)_(?P<budget>\d+)_seed(?P<seed>\d+)\.json$")
-PLANNER = {"select": "select", "cem": "cem", "cemdata": "cem"}  # run name -> planner key in the JSON's results
-ORDER = ("select", "cem", "cemdata")
+NAME = re.compile(r"^rq2_(?P<env>[a-z]+)_(?P<run>select|cemdata|cemimage|cem)_(?P<budget>\d+)_seed(?P<seed>\d+)\.json$")
+PLANNER = {"select": "select", "cem": "cem", "cemdata": "cem", "cemimage": "cem-image"}  # run -> the JSON's planner
+ORDER = ("select", "cem", "cemdata", "cemimage")
 
 
 def load(folder: Path) -> dict:
@@ -53,10 +53,13 @@ def _fisher(k: int, n: int, kb: int, nb: int) -> float:
 
 
 def _plans(res: dict) -> str:
+    """The two chosen-plan cells: predicted success (blank for B1, whose score is an image distance) and the executed
+    mean |xyz| / |gripper| (both blank when the result predates ``chosen_plans``)."""
     cp = res.get("chosen_plans") or {}
     if not cp.get("plans"):
         return " | "
-    return (f"{cp['chosen_success_prob_mean']:.3f} | {cp['executed_abs_xyz_mean']:.3f} / "
+    p = cp.get("chosen_success_prob_mean")
+    return (f"{'' if p is None else format(p, '.3f')} | {cp['executed_abs_xyz_mean']:.3f} / "
             f"{cp['executed_abs_gripper_mean']:.3f}")
 
 

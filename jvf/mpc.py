@@ -242,7 +242,8 @@ class Runner:
                 "steps": np.asarray(steps)}
 
     def _step_impl(self, encoder, models, states, pstates, c, key):
-        """One MPC iteration for E episodes. c [E, 384]; -> (states, pstates, record)."""
+        """One MPC iteration for E episodes. c: the goals, [E, 384] instruction embeddings or (cem-image) [E, N, D]
+        goal latents; -> (states, pstates, record)."""
         E = c.shape[0]
         frames = jax.vmap(self.renderer.render)(states)  # [E, h, w, 3] u8
         z = encoder.encode_batch(frames)  # [E, N, D]

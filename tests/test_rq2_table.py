@@ -27,6 +27,8 @@ def test_table_rows_pool_and_fisher(tmp_path):
         _write(tmp_path, "cem", 176, seed, kc, 100, plans=PLANS)
     _write(tmp_path, "cemdata", 176, 1, 2, 50, complete=False)  # cut: listed, no test, not pooled
     _write(tmp_path, "select", 64, 1, 90, 100)
+    _write(tmp_path, "cemimage", 64, 1, 0, 100, plans={"plans": 30, "chosen_image_score_mean": -0.3,
+                                                       "executed_abs_xyz_mean": 0.035, "executed_abs_gripper_mean": 0.2})
     (tmp_path / "rq2_drawer_cpu_diag_cem_176.json").write_text("{}")  # not a run name: ignored
     out = rt.table(rt.load(tmp_path))
     lines = out.splitlines()
@@ -42,6 +44,8 @@ def test_table_rows_pool_and_fisher(tmp_path):
     cut = next(ln for ln in lines if ln.startswith("| cemdata | 176 | 1 |"))
     assert "2/50 (cut)" in cut and cut.endswith("|  |")
     assert not any(ln.startswith("| **cemdata**") for ln in lines)
+    b1 = next(ln for ln in lines if ln.startswith("| cemimage | 64 | 1 |"))  # B1 reads the "cem-image" result
+    assert "|  | 0.035 / 0.200 |" in b1 and f"| {stats.fisher_exact([[0, 100], [90, 10]]).pvalue:.2g} |" in b1
 
 
 def test_bad_folders_are_refused(tmp_path, capsys):
