@@ -18,6 +18,27 @@ def scored_on(res: dict) -> str:
     return "held-out episodes" if res["eval_data"] == res["data"] else f"all episodes of `{res['eval_data']}`"
 
 
+def closed_loop_results(folder, pattern: str, name_re, planner_of) -> list:
+    """``experiments.closed_loop`` JSONs in ``folder`` (a Path) whose names (glob ``pattern``) match ``name_re``.
+
+    planner_of(match) names the planner whose result each file must hold. -> [(match, whole document, that planner's
+    result)], sorted by file name. Raises ValueError naming a file that is not such a result."""
+    out = []
+    for path in sorted(folder.glob(pattern)):
+        m = name_re.match(path.name)
+        if not m:
+            continue
+        planner = planner_of(m)
+        try:
+            doc = json.loads(path.read_text())
+            res = doc["results"][planner]
+            int(res["successes"]), int(res["episodes"])
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{path}: not a closed_loop result of planner {planner!r} ({e})") from None
+        out.append((m, doc, res))
+    return out
+
+
 def write_json(path: str, payload: dict) -> None:
     """Write JSON atomically (temp file + rename), creating the folder."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

@@ -12,13 +12,13 @@ is the unpaired one. Cut runs (``complete`` false) are marked and are left out o
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import sys
 from pathlib import Path
 
 from scipy import stats
 
+from experiments.common import closed_loop_results
 from jvf.evaluate import wilson
 
 NAME = re.compile(r"^guided_(?P<env>[a-z]+)_(?P<variant>[A-Za-z0-9]+)_seed(?P<seed>\d+)\.json$")
@@ -27,17 +27,8 @@ FIELDS = ("alpha_schedule", "guide_score", "trust_radius")
 
 def load(folder: Path) -> dict:
     """-> {(variant, seed): result dict of the guided planner}; raises ValueError on a file that is not one."""
-    runs = {}
-    for path in sorted(folder.glob("guided_*_seed*.json")):
-        m = NAME.match(path.name)
-        if not m:
-            continue
-        try:
-            res = json.loads(path.read_text())["results"]["guided"]
-            int(res["successes"]), int(res["episodes"])
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise ValueError(f"{path}: not a closed_loop result with a guided planner ({e})") from None
-        runs[(m["variant"], int(m["seed"]))] = res
+    runs = {(m["variant"], int(m["seed"])): res
+            for m, _, res in closed_loop_results(folder, "guided_*_seed*.json", NAME, lambda m: "guided")}
     if not runs:
         raise ValueError(f"no guided_<env>_<variant>_seed<S>.json files in {folder}")
     return runs

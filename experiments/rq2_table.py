@@ -14,13 +14,13 @@ false) are marked and left out of the pooled rows and tests.
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import sys
 from pathlib import Path
 
 from scipy import stats
 
+from experiments.common import closed_loop_results
 from jvf.evaluate import wilson
 
 NAME = re.compile(r"^rq2_(?P<env>[a-z]+)_(?P<run>select|cemdata|cemimage|cem)_(?P<budget>\d+)_seed(?P<seed>\d+)\.json$")
@@ -30,19 +30,8 @@ ORDER = ("select", "cem", "cemdata", "cemimage")
 
 def load(folder: Path) -> dict:
     """-> {(run, budget, seed): (result dict, device)}; raises ValueError on a file that is not one."""
-    runs = {}
-    for path in sorted(folder.glob("rq2_*_seed*.json")):
-        m = NAME.match(path.name)
-        if not m:
-            continue
-        try:
-            doc = json.loads(path.read_text())
-            res = doc["results"][PLANNER[m["run"]]]
-            int(res["successes"]), int(res["episodes"])
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise ValueError(f"{path}: not a closed_loop result of planner {PLANNER[m['run']]!r} ({e})") from None
-        device = doc.get("provenance", {}).get("device", "?")
-        runs[(m["run"], int(m["budget"]), int(m["seed"]))] = (res, device)
+    runs = {(m["run"], int(m["budget"]), int(m["seed"])): (res, doc.get("provenance", {}).get("device", "?"))
+            for m, doc, res in closed_loop_results(folder, "rq2_*_seed*.json", NAME, lambda m: PLANNER[m["run"]])}
     if not runs:
         raise ValueError(f"no rq2_<env>_<run>_<budget>_seed<S>.json files in {folder}")
     return runs
@@ -107,14 +96,13 @@ def table(runs: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.rq2_table", description=__doc__.split("\n")[0])
     ap.add_argument("folder")
-    args = ap.parse_args(argv)
+    folder = Path(ap.parse_args(argv).folder)
     try:
-        runs = load(Path(args.folder))
-    except ValueError as e:
+        print(table(load(folder)))
+        return 0
+    except ValueError as e:  # no run files, or a file that is not a closed_loop result
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(table(runs))
-    return 0
 
 
 if __name__ == "__main__":
