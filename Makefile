@@ -12,7 +12,7 @@ export JAX_COMPILATION_CACHE_DIR ?= $(HOME)/.cache/jvf/jax
 export PYTHONUNBUFFERED := 1
 
 .PHONY: install test demo bench bench-env bench-data bench-wm bench-prior bench-plan bench-value data expert-eval env-grid clean \
-	synth-scenes train-world-model train-prior train-value train-all eval-offline eval-closed-loop text-table soak
+	synth-scenes train-world-model train-prior train-value train-all train-align eval-offline eval-closed-loop text-table soak
 
 $(STAMP): pyproject.toml
 	@echo "[jvf] installing into $(VENV) (first run only)"
@@ -87,6 +87,11 @@ train-value: $(DATA_DIR)/manifest.json
 
 train-all: $(DATA_DIR)/manifest.json
 	$(call recipe,train,$(DATA_DIR)) $(TRAIN) --stages encoder,world_model,prior,value $(recipe_args)
+
+# Baseline B2's language-to-latent aligner (jvf.align) on CKPT_DIR's frozen encoder -> $(CKPT_DIR)/align/
+train-align: $(DATA_DIR)/manifest.json
+	$(PYTHON) -m jvf.align train --ckpt $(CKPT_DIR) --data $(DATA_DIR) $(if $(TEXT_TABLE),--text-table $(TEXT_TABLE)) \
+		$(if $(FORCE),--force)
 
 eval-offline: $(STAMP)
 	$(PYTHON) -m jvf.evaluate --ckpt $(CKPT_DIR) --data $(DATA_DIR) --out experiments/results/offline_$(ENV).json --update-manifest

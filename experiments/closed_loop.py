@@ -148,7 +148,7 @@ def main(argv=None) -> int:
 
     for planner in [p for p in args.planners.split(",") if p]:
         kw = {"disagreement_penalty": args.disagreement_penalty} if planner in ("select", "guided") else {}
-        if planner in ("cem", "cem-image"):
+        if planner in ("cem",) + mpc.IMAGE_GOAL_PLANNERS:
             kw.update(iterations=args.cem_iterations, cem_scale=args.cem_scale)
         if planner == "guided":
             kw.update(guidance=args.guidance, candidate_batch=args.candidate_batch, guide_schedule=args.guide_schedule,
@@ -184,7 +184,7 @@ def main(argv=None) -> int:
                 outcomes[name] = outcomes.get(name, 0) + v
             for name, v in plan_summary(res, args.execute).items():
                 plans[name] = plans.get(name, 0) + v
-            if "goal" in res:
+            if "goal" in res and "reached" in res["goal"]:
                 goals_reached += int(np.sum(res["goal"]["reached"]))
             done += n
             k = int(np.sum(succ))
@@ -198,7 +198,8 @@ def main(argv=None) -> int:
                                 "planner_config": repr(agent.planner_cfg), "complete": done >= args.episodes,
                                 "outcomes": dict(outcomes), "chosen_plans": chosen_plans(plans, runner.image_goal),
                                 "max_replans": args.max_replans,
-                                **({"goal_images_reached": goals_reached} if runner.image_goal else {})}
+                                **({"goal_images_reached": goals_reached}
+                                   if runner.image_goal and not runner.lang_goal else {})}
             save()
         print(f"[jvf] {planner}: {k}/{len(succ)} = {k / len(succ):.3f} (95% CI {lo:.3f}-{hi:.3f}); episodes in which "
               f"another instruction of the task held: {outcomes['same_task_other']} ({outcomes['same_task_other_only']} "

@@ -16,6 +16,10 @@ instruction (``envs.experts``, nominal noise) runs until the instruction holds (
 the camera frame of that state, encoded by the frozen encoder, is z_g [N, D]. This is one more compiled program
 (``Runner.goal``). The result records whether the expert reached the goal (``goal_reached``) and when.
 
+Planner "cem-lang" is baseline B2, "Language -> Latent + CEM": the goal latent is predicted from the language instead,
+z_g_hat = A(z_0, c) with ``jvf.align``'s aligner A (``<ckpt>/align``), the reset frame's latent z_0 and the
+instruction's embedding c; then it plans as B1 does. That is one more small compiled program (``Runner.align_goal``).
+
     agent = load_agent("checkpoints/drawer", planner="select", K=64)
     runner = Runner(envs.make("drawer"), agent, MPCConfig())
     result = runner.run(jax.random.key(0), episodes=8, language_split="heldout_paraphrase")
@@ -37,7 +41,10 @@ from jvf import encoder as enc
 from jvf import planners
 
 Array = jax.Array
-PLANNERS = ("select", "guided", "cem", "cem-image")  # cem-image: B1, CEM on the image-goal energy (no language)
+# cem-image: B1, CEM on the image-goal energy (no language); cem-lang: B2, the same CEM to a goal latent that
+# jvf.align predicts from the instruction and the reset frame
+PLANNERS = ("select", "guided", "cem", "cem-image", "cem-lang")
+IMAGE_GOAL_PLANNERS = ("cem-image", "cem-lang")  # CEM on the energy mean |z_hat_H - z_g|
 CEM_SCALES = ("vjepa2", "data")  # planner_config's cem_scale
 
 
@@ -68,6 +75,7 @@ class Agent:
     planner_cfg: Any
     name: str
     camera: str = "front"  # the scene camera its training frames came from (envs.scene.CAMERAS)
+    align: Any = None  # B2 (cem-lang): (params, jvf.align.AlignConfig), the language-to-latent aligner
 
     @property
     def H(self) -> int:
@@ -110,8 +118,8 @@ def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, g
                                      candidate_batch=candidate_batch, guide_dims=guide_dims,
                                      at_clean_estimate=at_clean_estimate, disagreement_penalty=disagreement_penalty,
                                      guide_score=guide_score, trust_radius=trust_radius)
-    if planner in ("cem", "cem-image"):
-        objective = "image" if planner == "cem-image" else objective
+    if planner in ("cem",) + IMAGE_GOAL_PLANNERS:
+        objective = "image" if planner in IMAGE_GOAL_PLANNERS else objective
         cfg = planners.CEMConfig(K=K, H=H, iterations=iterations, elites=max(1, K // 8), objective=objective)
         if cem_scale == "vjepa2":
             return cfg
@@ -138,7 +146,16 @@ def load_agent(ckpt_dir: str | Path, planner: str = "select", *, K: int = 64, fl
     if kw.get("cem_scale") == "data":  # the dataset's action statistics, as the prior's normaliser holds them
         kw["action_stats"] = tuple(np.asarray(f_params["norm"][k], np.float64) for k in ("mean", "std"))
     cfg = planner_config(planner, fcfg.H, K=K, objective=objective, **kw)
-    return Agent(enc.frozen(enc_params, ecfg), models, cfg, planner, camera=checkpoint_camera(ckpt_dir))
+    align = None
+    if planner == "cem-lang":
+        from jvf import align as align_mod
+
+        align = align_mod.load(ckpt_dir)
+        N, D = wcfg.grid[0] * wcfg.grid[1], wcfg.embed_dim
+        if (align[1].num_tokens, align[1].embed_dim) != (N, D):
+            raise AgentError(f"the aligner in {str(Path(ckpt_dir) / align_mod.STAGE)!r} maps [{align[1].num_tokens}, "
+                             f"{align[1].embed_dim}] latents, the checkpoint's encoder gives [{N}, {D}]: retrain it")
+    return Agent(enc.frozen(enc_params, ecfg), models, cfg, planner, camera=checkpoint_camera(ckpt_dir), align=align)
 
 
 def checkpoint_camera(ckpt_dir: str | Path) -> str:
@@ -194,7 +211,11 @@ class Runner:
         self._reset = jax.jit(jax.vmap(env.reset))
         self._step = jax.jit(self._step_impl)
         self._goal = jax.jit(self._goal_impl)
+        self._align_goal = jax.jit(self._align_goal_impl)
         self.image_goal = getattr(agent.planner_cfg, "objective", None) == "image"
+        self.lang_goal = agent.align is not None  # B2: the goal latent comes from the language
+        if self.lang_goal and not self.image_goal:
+            raise AgentError("an aligner (B2) goes with the image-goal objective (planner cem-lang)")
 
     def _goal_impl(self, encoder, states, key, goal_steps):
         """B1's goal images. states: E reset states; goal_steps [] int32 (traced, so that one program serves every
@@ -232,6 +253,19 @@ class Runner:
         frames = jax.vmap(self.renderer.render)(states)  # [E, h, w, 3] u8
         reached = states.info["success"] & ~states.info["diverged"]
         return encoder.encode_batch(frames), frames, reached, states.info["step"]
+
+    def _align_goal_impl(self, encoder, align_params, states, c):
+        """B2's goal latents: E reset states, c [E, 384] -> z_g_hat [E, N, D] = A(E(frame_0), c)."""
+        from jvf import align
+
+        acfg = self.agent.align[1]
+        z0 = encoder.encode_batch(jax.vmap(self.renderer.render)(states))  # [E, N, D]
+        return jax.vmap(lambda z, cc: align.apply(align_params, acfg, z, cc))(z0, c)
+
+    def align_goal(self, states, c) -> dict:
+        """B2's goal latents for E reset states and instruction embeddings c [E, 384] -> {"z": [E, N, D]}."""
+        z = self._align_goal(self.agent.encoder, self.agent.align[0], states, jnp.asarray(c, jnp.float32))
+        return {"z": np.asarray(jax.device_get(z)), "source": "language"}
 
     def goal(self, states, key: Array) -> dict:
         """B1's goal images for E reset states (see _goal_impl) -> {"z": [E, N, D], "frames", "reached", "steps"}."""
@@ -289,7 +323,8 @@ class Runner:
         spec still decides success, unless ``specs`` [E, 3] replaces it). text_embed: texts -> [E, 384] (default:
         MiniLM). on_step(i, record_np, dt_s) is called after each MPC iteration with the host copy of its record.
         With an image-goal planner (cem-image) the goal is the expert's goal image of each episode, not the text
-        (which is still rendered and logged); the result then has "goal" (``Runner.goal``'s dict).
+        (which is still rendered and logged); the result then has "goal" (``Runner.goal``'s dict). With cem-lang (B2)
+        the goal is the aligner's latent from the text and the reset frame ("goal" is ``Runner.align_goal``'s dict).
         """
         from jvf import language
 
@@ -313,7 +348,12 @@ class Runner:
         if len(texts) != episodes:
             raise AgentError(f"{len(texts)} instruction texts for {episodes} episodes")
         goal = None
-        if self.image_goal:  # B1: the goal latent of each episode, from its own reset state; the key is kept apart
+        if self.lang_goal:  # B2: the goal latent predicted from the instruction and the reset frame
+            print(f"[jvf] aligning the instruction(s) to goal latents (B2; compiles one more small program the first "
+                  f"time)", flush=True)
+            goal = self.align_goal(states, (text_embed or language.embed)(texts))
+            c = jnp.asarray(goal["z"], jnp.float32)  # [E, N, D]
+        elif self.image_goal:  # B1: the goal latent of each episode, from its own reset state; the key is kept apart
             print(f"[jvf] making the goal images: the scripted expert from each of the {episodes} reset state(s) "
                   f"(compiles one more program the first time)", flush=True)
             goal = self.goal(states, jax.random.fold_in(key, 7))
@@ -408,13 +448,16 @@ def write_episode_logs(result: dict, out_dir: str | Path, *, env_name: str, spli
                 "planner": planner, "execute": execute,
                 "episode_index": start_index + e, "batch_episodes": E, "batch_index": e}
         goal = result.get("goal")
-        if goal is not None:  # B1: whether the scripted expert reached the instruction in the goal image, and when
-            info.update(goal_reached=bool(goal["reached"][e]), goal_steps=int(goal["steps"][e]))
+        if goal is not None and "reached" in goal:  # B1: whether the expert reached the instruction, and when
+            info.update(goal_source="expert_image", goal_reached=bool(goal["reached"][e]),
+                        goal_steps=int(goal["steps"][e]))
+        elif goal is not None:  # B2: the goal latent was predicted from the language; there is no goal image
+            info.update(goal_source="aligned_language")
         with logs.EpisodeLogWriter(path, info=info, force=force) as w:
             w.write_instruction({"task": task, "spec": [int(x) for x in spec],
                                  "a_color": COLOR_NAMES[int(result["block_colors"][e][spec[1]])],
                                  "b_color": COLOR_NAMES[int(b_col)]}, result["texts"][e])
-            if goal is not None:
+            if goal is not None and "frames" in goal:
                 w.write_goal_image(goal["frames"][e])
             t = 0
             for i, rec in enumerate(recs):

@@ -18,7 +18,8 @@ import sys
 import time
 from pathlib import Path
 
-PLANNERS = ("select", "guided", "cem", "cem-image")  # jvf.mpc.PLANNERS, kept here so --help needs no jax import
+# jvf.mpc.PLANNERS, kept here so --help needs no jax import
+PLANNERS = ("select", "guided", "cem", "cem-image", "cem-lang")
 GUIDE_SCORES = ("logit", "log_prob")  # jvf.planners.guided.GUIDE_SCORES, kept here so --help needs no jax import
 EXIT_USAGE, EXIT_MISSING = 2, 2
 CHECKPOINT_ROOT = Path(__file__).resolve().parent.parent / "checkpoints"
@@ -177,7 +178,10 @@ def run_cli(args) -> int:
     res = runner.run(key, args.episodes, language_split=args.language_split, texts=texts, specs=specs,
                      on_step=on_step, max_replans=-(-T // args.h))  # T: the env's length or --max-steps
     for e in range(args.episodes):
-        if "goal" in res:  # B1 plans to a goal image, not to the text
+        if "goal" in res and res["goal"].get("source") == "language":  # B2
+            print(f"[jvf] episode {e}: goal latent aligned from the instruction and the reset frame (jvf.align)",
+                  flush=True)
+        elif "goal" in res:  # B1 plans to a goal image, not to the text
             g = res["goal"]
             print(f"[jvf] episode {e}: goal image from the scripted expert, which "
                   f"{'reached the instruction' if g['reached'][e] else 'did NOT reach the instruction'} in "

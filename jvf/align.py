@@ -1,0 +1,352 @@
+"""Baseline B2, "Language -> Latent + CEM": language aligned to the JEPA latent, then V-JEPA 2-AC's image-goal CEM.
+
+This is the design the write-up argues against (section 6.3, B2), built here so that it can be measured. A small
+network A maps the latent of the current camera frame and the instruction's MiniLM embedding to the latent of a frame
+in which the instruction holds:
+
+    z_g_hat = A(z_t, c) = z_t + f(z_t, c)        z_t, z_g_hat [N, D] (the frozen encoder's tokens), c [384]
+
+f is a small transformer over the N tokens (a linear embedding of each token plus a learned position and the
+projected instruction, ``depth`` pre-norm blocks, a linear head to D), so a token can see the whole scene (which
+block is red) as well as the text. It is trained by regression, mean |A(z_t, c) - z_g|, on the generated dataset:
+for every episode e and scene instruction j that holds at some valid step, the goal latent z_g is the encoded frame
+of the first step t* at which j holds (the same state B1's expert goal image shows), and z_t is the frame of a step
+t uniform in [0, t*]. Texts are each episode's scene instructions in its train phrasing, replaced with probability
+``paraphrase_prob`` by another train phrasing (held-out paraphrases are never seen in training).
+
+The planner ``cem-lang`` (``jvf.mpc``) computes z_g_hat = A(z_0, c) once per episode from the reset frame, then
+plans exactly as B1 (``cem-image``) does, on ||z_hat_H - z_g_hat||_1.
+
+    python -m jvf.align train --ckpt checkpoints/drawer --data data/drawer_cpu   # -> checkpoints/drawer/align/
+
+The checkpoint's meta holds the command, the git revision, the dataset digest and the held-out metrics: the L1 of
+A against two references, copy (z_g_hat = z_t: nothing moves) and the mean goal latent of the training pairs.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jvf import nn
+
+Array = jax.Array
+STAGE = "align"  # the checkpoint folder under a jvf.pipeline checkpoint directory
+TEXT_DIM = 384
+
+
+class AlignError(ValueError):
+    """Training or loading the aligner cannot go on as asked; the message says why."""
+
+
+@dataclasses.dataclass(frozen=True)
+class AlignConfig:
+    num_tokens: int = 16  # N, the encoder's tokens per frame
+    embed_dim: int = 64  # D, the encoder's token width
+    text_dim: int = TEXT_DIM
+    width: int = 128
+    depth: int = 2
+    heads: int = 4
+    mlp_ratio: float = 4.0
+
+    def __post_init__(self):
+        for name in ("num_tokens", "embed_dim", "text_dim", "width", "depth", "heads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"AlignConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.width % self.heads:
+            raise ValueError(f"AlignConfig.width ({self.width}) must be a multiple of heads ({self.heads})")
+
+
+@dataclasses.dataclass(frozen=True)
+class AlignTrainConfig:
+    steps: int = 3000
+    batch: int = 64
+    lr: float = 1e-3
+    warmup: int = 100
+    weight_decay: float = 1e-4
+    paraphrase_prob: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.steps < 1 or self.batch < 1:
+            raise ValueError(f"steps and batch must be >= 1, got {self.steps}, {self.batch}")
+        if not 0.0 <= self.paraphrase_prob <= 1.0:
+            raise ValueError(f"paraphrase_prob must be in [0, 1], got {self.paraphrase_prob}")
+
+
+def init(key: Array, cfg: AlignConfig) -> dict:
+    k_tok, k_txt, k_pos, k_head, k_blocks = jax.random.split(key, 5)
+    return {"tok": nn.init_dense(k_tok, cfg.embed_dim, cfg.width),
+            "text": nn.init_dense(k_txt, cfg.text_dim, cfg.width),
+            "pos": 0.02 * jax.random.normal(k_pos, (cfg.num_tokens, cfg.width)),  # [N, W]
+            "blocks": [nn.init_block(k, cfg.width, cfg.heads, cfg.mlp_ratio)
+                       for k in jax.random.split(k_blocks, cfg.depth)],
+            "norm": nn.init_layer_norm(cfg.width),
+            "head": nn.init_dense(k_head, cfg.width, cfg.embed_dim, scale=0.0)}  # f = 0 at init: A starts as copy
+
+
+def apply(params: dict, cfg: AlignConfig, z: Array, c: Array) -> Array:
+    """z [N, D] (the current frame's latent), c [384] (the instruction's embedding) -> z_g_hat [N, D]."""
+    if z.shape != (cfg.num_tokens, cfg.embed_dim) or c.shape != (cfg.text_dim,):
+        raise AlignError(f"align.apply takes z [{cfg.num_tokens}, {cfg.embed_dim}] and c [{cfg.text_dim}], got "
+                         f"{tuple(z.shape)} and {tuple(c.shape)}")
+    h = nn.dense(params["tok"], z) + params["pos"] + nn.dense(params["text"], c)[None]  # [N, W]
+    for p in params["blocks"]:
+        h = nn.block(p, h, num_heads=cfg.heads)
+    return z + nn.dense(params["head"], nn.layer_norm(params["norm"], h))  # [N, D]
+
+
+def l1(a: Array, b: Array) -> Array:
+    """mean |a - b| over the last two axes (tokens, channels): B1's and B2's energy. [..., N, D] -> [...]."""
+    return jnp.mean(jnp.abs(a - b), axis=(-2, -1))
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Training pairs
+# --------------------------------------------------------------------------------------------------------------------
+def goal_pairs(success: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """success [E, T+1, J] bool, valid [E] (valid steps per episode) -> [P, 3] int32 rows (episode, instruction j,
+    t* = the first step <= valid at which j holds), one per (episode, instruction) that ever holds."""
+    success = np.asarray(success, bool)
+    E, T1, _ = success.shape
+    ok = success & (np.arange(T1)[None, :, None] <= np.asarray(valid)[:, None, None])  # [E, T+1, J]
+    ever = ok.any(axis=1)  # [E, J]
+    first = ok.argmax(axis=1)  # [E, J]
+    e, j = np.nonzero(ever)
+    return np.stack([e, j, first[e, j]], axis=1).astype(np.int32)
+
+
+def sample_batch(key: Array, z: Array, text: Array, pairs: Array, batch: int) -> dict:
+    """A training batch from the device arrays: z [E, T+1, N, D] latents, text [E, J, 384], pairs [P, 3].
+    -> {"z_t" [B, N, D], "c" [B, 384], "z_g" [B, N, D]} with t uniform in [0, t*]."""
+    k_p, k_t = jax.random.split(key)
+    row = pairs[jax.random.randint(k_p, (batch,), 0, pairs.shape[0])]  # [B, 3]
+    e, j, t_star = row[:, 0], row[:, 1], row[:, 2]
+    t = jnp.floor(jax.random.uniform(k_t, (batch,)) * (t_star + 1)).astype(jnp.int32)  # [B] in [0, t*]
+    return {"z_t": z[e, t], "c": text[e, j], "z_g": z[e, t_star]}
+
+
+def loss_fn(cfg: AlignConfig):
+    def loss(params, batch, key):
+        del key
+        pred = jax.vmap(lambda zz, cc: apply(params, cfg, zz, cc))(batch["z_t"], batch["c"])  # [B, N, D]
+        value = jnp.mean(l1(pred, batch["z_g"]))
+        return value, {"l1": value, "copy_l1": jnp.mean(l1(batch["z_t"], batch["z_g"]))}
+
+    return loss
+
+
+def evaluate(params, cfg: AlignConfig, z: np.ndarray, text: np.ndarray, pairs: np.ndarray,
+             mean_goal: np.ndarray) -> dict:
+    """Held-out L1 over every pair at t = 0 (what the planner sees) and at every t in [0, t*].
+    z [E, T+1, N, D], text [E, J, 384], pairs [P, 3]; mean_goal [N, D] (the training pairs' mean goal latent)."""
+    f = jax.jit(jax.vmap(lambda zz, cc: apply(params, cfg, zz, cc)))
+    out = {"pairs": int(len(pairs))}
+    for name, ts in (("t0", [np.zeros(len(pairs), np.int64)]), ("all_t", None)):
+        rows = [(e, j, t_star, t) for e, j, t_star in pairs
+                for t in ([0] if ts is not None else range(int(t_star) + 1))]
+        if not rows:
+            continue
+        e, j, ts_, t = (np.asarray(x) for x in zip(*rows))
+        z_t, z_g, c = z[e, t], z[e, ts_], text[e, j]
+        pred = np.asarray(f(jnp.asarray(z_t), jnp.asarray(c)))
+        out[name] = {"states": int(len(rows)), "model_l1": float(np.mean(np.abs(pred - z_g))),
+                     "copy_l1": float(np.mean(np.abs(z_t - z_g))),
+                     "mean_goal_l1": float(np.mean(np.abs(mean_goal[None] - z_g)))}
+        out[name]["ratio_to_copy"] = out[name]["model_l1"] / max(out[name]["copy_l1"], 1e-12)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Train and load
+# --------------------------------------------------------------------------------------------------------------------
+def _encode_all(enc_params, ecfg, images: Array, chunk: int = 256) -> np.ndarray:
+    """images [E, T+1, h, w, 3] u8 -> z [E, T+1, N, D] f32 with the frozen encoder, in chunks of frames."""
+    from jvf import encoder as enc
+
+    flat = images.reshape((-1,) + images.shape[2:])
+    f = jax.jit(jax.vmap(lambda x: enc.encode(enc_params, ecfg, x)))
+    parts = []
+    for i in range(0, flat.shape[0], chunk):
+        part = flat[i:i + chunk]
+        n = part.shape[0]
+        if n < chunk:  # one compiled shape: pad the last chunk
+            part = jnp.concatenate([part, jnp.zeros((chunk - n,) + part.shape[1:], part.dtype)])
+        parts.append(np.asarray(f(part))[:n])
+    z = np.concatenate(parts)
+    return z.reshape(images.shape[:2] + z.shape[1:])
+
+
+def train(ckpt_dir: str | Path, data_dir: str | Path, *, cfg: AlignConfig | None = None,
+          tcfg: AlignTrainConfig = AlignTrainConfig(), text_table: str | None = None, force: bool = False,
+          progress: bool = True, command: str | None = None) -> dict:
+    """Train the aligner on ``data_dir`` with the frozen encoder of ``ckpt_dir`` and save it to ``ckpt_dir/align``.
+    Training and held-out episodes are the checkpoint manifest's (``train_episodes``/``heldout_episodes``), so the
+    aligner is judged on episodes no stage trained on. -> the checkpoint's metrics."""
+    import json
+
+    import optax  # noqa: F401  (jvf.train builds the optimiser)
+
+    from jvf import checkpoint, data as data_mod, logs, pipeline, train as train_mod
+    from jvf.language import embedder
+
+    ckpt_dir = Path(ckpt_dir)
+    out = ckpt_dir / STAGE
+    if checkpoint.latest_step(str(out)) is not None and not force:
+        raise AlignError(f"{str(out)!r} already holds an aligner checkpoint; pass --force to replace it")
+    try:
+        manifest = json.loads((ckpt_dir / pipeline.MANIFEST).read_text())
+    except (OSError, ValueError) as e:
+        raise AlignError(f"cannot read the checkpoint manifest {str(ckpt_dir / pipeline.MANIFEST)!r}: {e}") from None
+    try:
+        enc_params, ecfg = pipeline.load_stage(ckpt_dir, "encoder")
+        ds = data_mod.Dataset(data_dir)
+    except (checkpoint.CheckpointError, data_mod.DataError) as e:
+        raise AlignError(str(e)) from None
+    digest = pipeline.dataset_digest(ds)
+    if manifest.get("data_digest") not in (None, digest):
+        print(f"[jvf] align: note: {str(data_dir)!r} is not the dataset the checkpoint's stages were trained on "
+              f"(digest {digest[:12]} against {str(manifest.get('data_digest'))[:12]})", flush=True)
+    try:
+        pipeline.require_same_camera(manifest, ds, f"checkpoint {str(ckpt_dir)!r}", data_dir)
+    except pipeline.PipelineError as e:
+        raise AlignError(str(e)) from None
+    if ds.image_size != ecfg.image_size:
+        raise AlignError(f"dataset frames are {ds.image_size}px but the encoder takes {ecfg.image_size}px")
+    n = len(ds)
+    lo, hi = manifest.get("train_episodes", [0, n]), manifest.get("heldout_episodes", [n, n])
+    train_eps, held_eps = np.arange(lo[0], min(lo[1], n)), np.arange(hi[0], min(hi[1], n))
+    if len(train_eps) == 0:
+        raise AlignError(f"no training episodes: the manifest's train_episodes {lo} and the dataset's {n} episodes")
+    embed = embedder(text_table)
+    print(f"[jvf] align: loading {len(train_eps)} training and {len(held_eps)} held-out episodes of "
+          f"{str(data_dir)!r}", flush=True)
+    data = pipeline.load_device_data(ds, train_eps, embed, phrasings=tcfg.paraphrase_prob > 0)
+    print(f"[jvf] align: encoding {int(np.prod(data['images'].shape[:2]))} frames with the frozen encoder", flush=True)
+    z_train = _encode_all(enc_params, ecfg, data["images"])  # [E, T+1, N, D]
+    pairs = goal_pairs(np.asarray(data["success"]), np.asarray(data["valid"]))
+    if len(pairs) == 0:
+        raise AlignError(f"no instruction holds in any valid step of the {len(train_eps)} training episodes: "
+                         f"nothing to align to")
+    cfg = cfg or AlignConfig(num_tokens=z_train.shape[2], embed_dim=z_train.shape[3])
+    if (cfg.num_tokens, cfg.embed_dim) != z_train.shape[2:]:
+        raise AlignError(f"AlignConfig takes [{cfg.num_tokens}, {cfg.embed_dim}] latents; the encoder gives "
+                         f"{list(z_train.shape[2:])}")
+    mean_goal = z_train[pairs[:, 0], pairs[:, 2]].mean(axis=0)  # [N, D]
+    dev = {"z": jnp.asarray(z_train), "text": data["text"], "pairs": jnp.asarray(pairs)}
+    if tcfg.paraphrase_prob > 0:
+        dev.update({k: data[k] for k in ("text_spec", "text_table")})
+    key = jax.random.key(tcfg.seed)
+    params = init(jax.random.fold_in(key, 0), cfg)
+    ocfg = pipeline.StageConfig(steps=tcfg.steps, batch=tcfg.batch, lr=tcfg.lr, warmup=tcfg.warmup,
+                                weight_decay=tcfg.weight_decay).optim()
+    tx = train_mod.make_optimizer(ocfg)
+    inner = loss_fn(cfg)
+
+    def batch_loss(p, d, k):  # the batch is drawn inside the jitted step from the device arrays
+        k_aug, k_b = jax.random.split(k)
+        text = d["text"]
+        if tcfg.paraphrase_prob > 0:
+            text = pipeline.paraphrase_augmented(d, k_aug, tcfg.paraphrase_prob)["text"]
+        return inner(p, sample_batch(k_b, d["z"], text, d["pairs"], tcfg.batch), k)
+
+    step = train_mod.make_train_step(batch_loss, tx, schedule=train_mod.make_schedule(ocfg))
+    state = train_mod.init_train_state(jax.random.fold_in(key, 1), params, tx)
+    print(f"[jvf] align: {len(pairs)} (episode, instruction) goal pairs; compiling the train step "
+          f"(batch {tcfg.batch}, {nn.count_params(params):,} parameters)", flush=True)
+    t0 = time.perf_counter()
+    bar = range(tcfg.steps)
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(bar, desc="jvf.align", unit="step", mininterval=2.0)
+    last = {}
+    for _ in bar:
+        state, m = step(state, dev)
+        if not progress and int(state.step) % 500 == 0:
+            print(f"[jvf] align: step {int(state.step)} L1 {float(m['l1']):.4f} (copy {float(m['copy_l1']):.4f})",
+                  flush=True)
+        last = m
+    last = {k: float(v) for k, v in jax.device_get(last).items()}
+    if not np.isfinite(last["loss"]):
+        raise AlignError(f"training diverged: loss {last['loss']}; nothing was saved")
+    secs = time.perf_counter() - t0
+    metrics = {"train": dict(last, steps=tcfg.steps, seconds=secs)}
+    if len(held_eps):
+        held = pipeline.load_device_data(ds, held_eps, embed)
+        z_held = _encode_all(enc_params, ecfg, held["images"])
+        hp = goal_pairs(np.asarray(held["success"]), np.asarray(held["valid"]))
+        metrics["heldout"] = evaluate(state.params, cfg, z_held, np.asarray(held["text"]), hp, mean_goal)
+        metrics["heldout"]["episodes"] = int(len(held_eps))
+    prov = logs.provenance(command)
+    extra = {"train_config": dataclasses.asdict(tcfg), "data_dir": str(data_dir), "data_digest": digest,
+             "train_episodes": [int(train_eps[0]), int(train_eps[-1]) + 1], "heldout_episodes":
+             [int(held_eps[0]), int(held_eps[-1]) + 1] if len(held_eps) else [], "goal_pairs": int(len(pairs)),
+             "provenance": prov}
+    checkpoint.save(str(out), tcfg.steps, jax.device_get(state.params), cfg, extra=extra, metrics=metrics)
+    print(f"[jvf] align: saved {out} ({secs:.0f} s)", flush=True)
+    return metrics
+
+
+def load(ckpt_dir: str | Path):
+    """-> (params, AlignConfig) of ``ckpt_dir/align``; CheckpointError if it is missing or corrupt."""
+    from jvf import checkpoint
+
+    d = Path(ckpt_dir) / STAGE
+    if checkpoint.latest_step(str(d)) is None:
+        raise checkpoint.CheckpointError(
+            f"no aligner checkpoint under {str(d)!r} (planner cem-lang, baseline B2, needs one): train it with "
+            f"`python -m jvf.align train --ckpt {ckpt_dir} --data DATA_DIR`")
+    params, cfg, _ = checkpoint.load(str(d), cfg_cls=AlignConfig)
+    return jax.tree_util.tree_map(jnp.asarray, params), cfg
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m jvf.align", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train", help="train the language-to-latent aligner of a checkpoint directory")
+    t.add_argument("--ckpt", required=True, help="a jvf.pipeline checkpoint directory (its encoder is used)")
+    t.add_argument("--data", required=True, help="a jvf.data dataset directory")
+    t.add_argument("--text-table", default=None, help="precomputed MiniLM table (jvf.language table)")
+    d = AlignTrainConfig()
+    t.add_argument("--steps", type=int, default=d.steps)
+    t.add_argument("--batch", type=int, default=d.batch)
+    t.add_argument("--lr", type=float, default=d.lr)
+    t.add_argument("--paraphrase-prob", type=float, default=d.paraphrase_prob)
+    t.add_argument("--seed", type=int, default=d.seed)
+    t.add_argument("--force", action="store_true", help="replace an existing aligner checkpoint")
+    t.add_argument("--no-progress", action="store_true")
+    return ap
+
+
+def main(argv=None) -> int:
+    import json
+
+    from jvf import checkpoint
+
+    args = _parser().parse_args(argv)
+    try:
+        tcfg = AlignTrainConfig(steps=args.steps, batch=args.batch, lr=args.lr,
+                                paraphrase_prob=args.paraphrase_prob, seed=args.seed)
+        cmd = "python -m jvf.align " + " ".join(sys.argv[1:] if argv is None else argv)
+        metrics = train(args.ckpt, args.data, tcfg=tcfg, text_table=args.text_table, force=args.force,
+                        progress=not args.no_progress, command=cmd)
+    except (AlignError, ValueError, checkpoint.CheckpointError) as e:
+        print(f"jvf.align: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(metrics, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    import jvf
+
+    jvf.enable_compilation_cache()
+    sys.exit(main())
