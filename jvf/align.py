@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -166,73 +165,26 @@ def evaluate(params, cfg: AlignConfig, z: np.ndarray, text: np.ndarray, pairs: n
 # --------------------------------------------------------------------------------------------------------------------
 # Train and load
 # --------------------------------------------------------------------------------------------------------------------
-def _encode_all(enc_params, ecfg, images: Array, chunk: int = 256) -> np.ndarray:
-    """images [E, T+1, h, w, 3] u8 -> z [E, T+1, N, D] f32 with the frozen encoder, in chunks of frames."""
-    from jvf import encoder as enc
-
-    flat = images.reshape((-1,) + images.shape[2:])
-    f = jax.jit(jax.vmap(lambda x: enc.encode(enc_params, ecfg, x)))
-    parts = []
-    for i in range(0, flat.shape[0], chunk):
-        part = flat[i:i + chunk]
-        n = part.shape[0]
-        if n < chunk:  # one compiled shape: pad the last chunk
-            part = jnp.concatenate([part, jnp.zeros((chunk - n,) + part.shape[1:], part.dtype)])
-        parts.append(np.asarray(f(part))[:n])
-    z = np.concatenate(parts)
-    return z.reshape(images.shape[:2] + z.shape[1:])
-
-
 def train(ckpt_dir: str | Path, data_dir: str | Path, *, cfg: AlignConfig | None = None,
           tcfg: AlignTrainConfig = AlignTrainConfig(), text_table: str | None = None, force: bool = False,
           progress: bool = True, command: str | None = None) -> dict:
     """Train the aligner on ``data_dir`` with the frozen encoder of ``ckpt_dir`` and save it to ``ckpt_dir/align``.
     Training and held-out episodes are the checkpoint manifest's (``train_episodes``/``heldout_episodes``), so the
     aligner is judged on episodes no stage trained on. -> the checkpoint's metrics."""
-    import json
+    from jvf import checkpoint, pipeline
 
-    import optax  # noqa: F401  (jvf.train builds the optimiser)
-
-    from jvf import checkpoint, data as data_mod, logs, pipeline, train as train_mod
-    from jvf.language import embedder
-
-    ckpt_dir = Path(ckpt_dir)
-    out = ckpt_dir / STAGE
+    out = Path(ckpt_dir) / STAGE
     if checkpoint.latest_step(str(out)) is not None and not force:
         raise AlignError(f"{str(out)!r} already holds an aligner checkpoint; pass --force to replace it")
     try:
-        manifest = json.loads((ckpt_dir / pipeline.MANIFEST).read_text())
-    except (OSError, ValueError) as e:
-        raise AlignError(f"cannot read the checkpoint manifest {str(ckpt_dir / pipeline.MANIFEST)!r}: {e}") from None
-    try:
-        enc_params, ecfg = pipeline.load_stage(ckpt_dir, "encoder")
-        ds = data_mod.Dataset(data_dir)
-    except (checkpoint.CheckpointError, data_mod.DataError) as e:
-        raise AlignError(str(e)) from None
-    digest = pipeline.dataset_digest(ds)
-    if manifest.get("data_digest") not in (None, digest):
-        print(f"[jvf] align: note: {str(data_dir)!r} is not the dataset the checkpoint's stages were trained on "
-              f"(digest {digest[:12]} against {str(manifest.get('data_digest'))[:12]})", flush=True)
-    try:
-        pipeline.require_same_camera(manifest, ds, f"checkpoint {str(ckpt_dir)!r}", data_dir)
+        src = pipeline.frozen_latent_episodes(ckpt_dir, data_dir, "align", text_table=text_table,
+                                              phrasings=tcfg.paraphrase_prob > 0)
     except pipeline.PipelineError as e:
         raise AlignError(str(e)) from None
-    if ds.image_size != ecfg.image_size:
-        raise AlignError(f"dataset frames are {ds.image_size}px but the encoder takes {ecfg.image_size}px")
-    n = len(ds)
-    lo, hi = manifest.get("train_episodes", [0, n]), manifest.get("heldout_episodes", [n, n])
-    train_eps, held_eps = np.arange(lo[0], min(lo[1], n)), np.arange(hi[0], min(hi[1], n))
-    if len(train_eps) == 0:
-        raise AlignError(f"no training episodes: the manifest's train_episodes {lo} and the dataset's {n} episodes")
-    embed = embedder(text_table)
-    print(f"[jvf] align: loading {len(train_eps)} training and {len(held_eps)} held-out episodes of "
-          f"{str(data_dir)!r}", flush=True)
-    data = pipeline.load_device_data(ds, train_eps, embed, phrasings=tcfg.paraphrase_prob > 0)
-    print(f"[jvf] align: encoding {int(np.prod(data['images'].shape[:2]))} frames with the frozen encoder", flush=True)
-    z_train = _encode_all(enc_params, ecfg, data["images"])  # [E, T+1, N, D]
+    data, z_train, held_eps = src["data"], src["z"], src["held_eps"]  # z_train [E, T+1, N, D]
     pairs = goal_pairs(np.asarray(data["success"]), np.asarray(data["valid"]))
     if len(pairs) == 0:
-        raise AlignError(f"no instruction holds in any valid step of the {len(train_eps)} training episodes: "
+        raise AlignError(f"no instruction holds in any valid step of the {len(src['train_eps'])} training episodes: "
                          f"nothing to align to")
     cfg = cfg or AlignConfig(num_tokens=z_train.shape[2], embed_dim=z_train.shape[3])
     if (cfg.num_tokens, cfg.embed_dim) != z_train.shape[2:]:
@@ -244,9 +196,6 @@ def train(ckpt_dir: str | Path, data_dir: str | Path, *, cfg: AlignConfig | None
         dev.update({k: data[k] for k in ("text_spec", "text_table")})
     key = jax.random.key(tcfg.seed)
     params = init(jax.random.fold_in(key, 0), cfg)
-    ocfg = pipeline.StageConfig(steps=tcfg.steps, batch=tcfg.batch, lr=tcfg.lr, warmup=tcfg.warmup,
-                                weight_decay=tcfg.weight_decay).optim()
-    tx = train_mod.make_optimizer(ocfg)
     inner = loss_fn(cfg)
 
     def batch_loss(p, d, k):  # the batch is drawn inside the jitted step from the device arrays
@@ -256,41 +205,25 @@ def train(ckpt_dir: str | Path, data_dir: str | Path, *, cfg: AlignConfig | None
             text = pipeline.paraphrase_augmented(d, k_aug, tcfg.paraphrase_prob)["text"]
         return inner(p, sample_batch(k_b, d["z"], text, d["pairs"], tcfg.batch), k)
 
-    step = train_mod.make_train_step(batch_loss, tx, schedule=train_mod.make_schedule(ocfg))
-    state = train_mod.init_train_state(jax.random.fold_in(key, 1), params, tx)
-    print(f"[jvf] align: {len(pairs)} (episode, instruction) goal pairs; compiling the train step "
-          f"(batch {tcfg.batch}, {nn.count_params(params):,} parameters)", flush=True)
-    t0 = time.perf_counter()
-    bar = range(tcfg.steps)
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(bar, desc="jvf.align", unit="step", mininterval=2.0)
-    last = {}
-    for _ in bar:
-        state, m = step(state, dev)
-        if not progress and int(state.step) % 500 == 0:
-            print(f"[jvf] align: step {int(state.step)} L1 {float(m['l1']):.4f} (copy {float(m['copy_l1']):.4f})",
-                  flush=True)
-        last = m
-    last = {k: float(v) for k, v in jax.device_get(last).items()}
-    if not np.isfinite(last["loss"]):
-        raise AlignError(f"training diverged: loss {last['loss']}; nothing was saved")
-    secs = time.perf_counter() - t0
-    metrics = {"train": dict(last, steps=tcfg.steps, seconds=secs)}
+    print(f"[jvf] align: {len(pairs)} (episode, instruction) goal pairs, {nn.count_params(params):,} parameters",
+          flush=True)
+    sc = pipeline.StageConfig(steps=tcfg.steps, batch=tcfg.batch, lr=tcfg.lr, warmup=tcfg.warmup,
+                              weight_decay=tcfg.weight_decay)
+    try:
+        params, last = pipeline.train_on_device_data("align", cfg, sc, params, batch_loss, dev,
+                                                     jax.random.fold_in(key, 1), progress=progress)
+    except pipeline.PipelineError as e:
+        raise AlignError(f"{e}; nothing was saved") from None
+    metrics = {"train": last}
     if len(held_eps):
-        held = pipeline.load_device_data(ds, held_eps, embed)
-        z_held = _encode_all(enc_params, ecfg, held["images"])
+        held = pipeline.load_device_data(src["ds"], held_eps, src["embed"])
+        z_held = pipeline.encode_episodes(src["enc_params"], src["ecfg"], held["images"])
         hp = goal_pairs(np.asarray(held["success"]), np.asarray(held["valid"]))
-        metrics["heldout"] = evaluate(state.params, cfg, z_held, np.asarray(held["text"]), hp, mean_goal)
+        metrics["heldout"] = evaluate(params, cfg, z_held, np.asarray(held["text"]), hp, mean_goal)
         metrics["heldout"]["episodes"] = int(len(held_eps))
-    prov = logs.provenance(command)
-    extra = {"train_config": dataclasses.asdict(tcfg), "data_dir": str(data_dir), "data_digest": digest,
-             "train_episodes": [int(train_eps[0]), int(train_eps[-1]) + 1], "heldout_episodes":
-             [int(held_eps[0]), int(held_eps[-1]) + 1] if len(held_eps) else [], "goal_pairs": int(len(pairs)),
-             "provenance": prov}
-    checkpoint.save(str(out), tcfg.steps, jax.device_get(state.params), cfg, extra=extra, metrics=metrics)
-    print(f"[jvf] align: saved {out} ({secs:.0f} s)", flush=True)
+    extra = pipeline.baseline_meta(tcfg, data_dir, src, command, goal_pairs=int(len(pairs)))
+    checkpoint.save(str(out), tcfg.steps, jax.device_get(params), cfg, extra=extra, metrics=metrics)
+    print(f"[jvf] align: saved {out} ({last['seconds']:.0f} s of training)", flush=True)
     return metrics
 
 

@@ -20,6 +20,9 @@ Planner "cem-lang" is baseline B2, "Language -> Latent + CEM": the goal latent i
 z_g_hat = A(z_0, c) with ``jvf.align``'s aligner A (``<ckpt>/align``), the reset frame's latent z_0 and the
 instruction's embedding c; then it plans as B1 does. That is one more small compiled program (``Runner.align_goal``).
 
+Planner "bc" is baseline B3, language-conditioned behaviour cloning: ``jvf.policy``'s flow policy (``<ckpt>/policy``)
+draws one chunk per step from (z_t, s_t, c) and it is run; the world model and the value only score it for the logs.
+
     agent = load_agent("checkpoints/drawer", planner="select", K=64)
     runner = Runner(envs.make("drawer"), agent, MPCConfig())
     result = runner.run(jax.random.key(0), episodes=8, language_split="heldout_paraphrase")
@@ -42,8 +45,8 @@ from jvf import planners
 
 Array = jax.Array
 # cem-image: B1, CEM on the image-goal energy (no language); cem-lang: B2, the same CEM to a goal latent that
-# jvf.align predicts from the instruction and the reset frame
-PLANNERS = ("select", "guided", "cem", "cem-image", "cem-lang")
+# jvf.align predicts from the instruction and the reset frame; bc: B3, the language-conditioned flow policy (jvf.policy)
+PLANNERS = ("select", "guided", "cem", "cem-image", "cem-lang", "bc")
 IMAGE_GOAL_PLANNERS = ("cem-image", "cem-lang")  # CEM on the energy mean |z_hat_H - z_g|
 CEM_SCALES = ("vjepa2", "data")  # planner_config's cem_scale
 
@@ -118,6 +121,8 @@ def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, g
                                      candidate_batch=candidate_batch, guide_dims=guide_dims,
                                      at_clean_estimate=at_clean_estimate, disagreement_penalty=disagreement_penalty,
                                      guide_score=guide_score, trust_radius=trust_radius)
+    if planner == "bc":
+        return planners.BCConfig(H=H, objective=objective)
     if planner in ("cem",) + IMAGE_GOAL_PLANNERS:
         objective = "image" if planner in IMAGE_GOAL_PLANNERS else objective
         cfg = planners.CEMConfig(K=K, H=H, iterations=iterations, elites=max(1, K // 8), objective=objective)
@@ -142,7 +147,15 @@ def load_agent(ckpt_dir: str | Path, planner: str = "select", *, K: int = 64, fl
     wm_params, wcfg = pipeline.load_stage(ckpt_dir, "world_model")
     v_params, vcfg = pipeline.load_stage(ckpt_dir, "value")
     f_params, fcfg = pipeline.load_stage(ckpt_dir, "prior")
-    models = planners.from_jvf(wm_params, wcfg, v_params, vcfg, f_params, fcfg, flow_steps=flow_steps)
+    pol = {}
+    if planner == "bc":
+        from jvf import policy as policy_mod
+
+        pol_params, pol_cfg = policy_mod.load(ckpt_dir)
+        if pol_cfg.H != fcfg.H:
+            raise AgentError(f"the policy plans chunks of {pol_cfg.H} actions, the checkpoint's prior {fcfg.H}")
+        pol = {"policy_params": pol_params, "policy_cfg": pol_cfg}
+    models = planners.from_jvf(wm_params, wcfg, v_params, vcfg, f_params, fcfg, flow_steps=flow_steps, **pol)
     if kw.get("cem_scale") == "data":  # the dataset's action statistics, as the prior's normaliser holds them
         kw["action_stats"] = tuple(np.asarray(f_params["norm"][k], np.float64) for k in ("mean", "std"))
     cfg = planner_config(planner, fcfg.H, K=K, objective=objective, **kw)

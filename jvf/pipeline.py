@@ -1244,6 +1244,87 @@ def load_stage(out: str | os.PathLike, stage: str, expected_cfg=None):
     return jax.tree_util.tree_map(jnp.asarray, params), cfg
 
 
+def encode_episodes(enc_params, ecfg: enc.EncoderConfig, images, chunk: int = 256) -> np.ndarray:
+    """images [E, T+1, h, w, 3] u8 -> z [E, T+1, N, D] f32 (host) with the frozen encoder, ``chunk`` frames at a
+    time (one compiled shape: the last chunk is padded)."""
+    flat = jnp.asarray(images).reshape((-1,) + tuple(images.shape[2:]))
+    f = jax.jit(lambda x: encode_frames(enc_params, ecfg, x))
+    parts = []
+    for i in range(0, flat.shape[0], chunk):
+        part = flat[i:i + chunk]
+        n = part.shape[0]
+        if n < chunk:
+            part = jnp.concatenate([part, jnp.zeros((chunk - n,) + part.shape[1:], part.dtype)])
+        parts.append(np.asarray(f(part))[:n])
+    z = np.concatenate(parts)
+    return z.reshape(tuple(images.shape[:2]) + z.shape[1:])
+
+
+def frozen_latent_episodes(ckpt_dir: str | os.PathLike, data_dir: str | os.PathLike, what: str, *,
+                           text_table: str | None = None, phrasings: bool = False) -> dict:
+    """What a model trained on top of a finished checkpoint's frozen encoder reads (the baselines' ``jvf.align``
+    and ``jvf.policy``): the dataset at ``data_dir`` split into the manifest's training and held-out episodes (so
+    that the held-out ones are those no stage trained on), the training episodes on the device
+    (``load_device_data``) and their frames' latents. PipelineError on a missing or mismatched piece.
+
+    -> {"manifest", "enc_params", "ecfg", "ds", "digest", "train_eps" [E], "held_eps" [E'], "embed",
+        "data" (load_device_data of the training episodes), "z" [E, T+1, N, D] f32 (host)}."""
+    from jvf import data as data_mod
+    from jvf.language import embedder
+
+    ckpt_dir = Path(ckpt_dir)
+    try:
+        manifest = json.loads((ckpt_dir / MANIFEST).read_text())
+    except (OSError, ValueError) as e:
+        raise PipelineError(f"{what}: cannot read the checkpoint manifest {str(ckpt_dir / MANIFEST)!r}: {e}") from None
+    try:
+        enc_params, ecfg = load_stage(ckpt_dir, "encoder")
+        ds = data_mod.Dataset(data_dir)
+    except (checkpoint.CheckpointError, data_mod.DataError) as e:
+        raise PipelineError(f"{what}: {e}") from None
+    digest = dataset_digest(ds)
+    if manifest.get("data_digest") not in (None, digest):
+        print(f"[jvf] {what}: note: {str(data_dir)!r} is not the dataset the checkpoint's stages were trained on "
+              f"(digest {digest[:12]} against {str(manifest.get('data_digest'))[:12]})", flush=True)
+    require_same_camera(manifest, ds, f"checkpoint {str(ckpt_dir)!r}", data_dir)
+    if ds.image_size != ecfg.image_size:
+        raise PipelineError(f"{what}: dataset frames are {ds.image_size}px but the encoder takes {ecfg.image_size}px")
+    n = len(ds)
+    lo, hi = manifest.get("train_episodes", [0, n]), manifest.get("heldout_episodes", [n, n])
+    train_eps, held_eps = np.arange(lo[0], min(lo[1], n)), np.arange(hi[0], min(hi[1], n))
+    if len(train_eps) == 0:
+        raise PipelineError(f"{what}: no training episodes (the manifest's train_episodes {lo}, {n} in the dataset)")
+    embed = embedder(text_table)
+    print(f"[jvf] {what}: loading {len(train_eps)} training and {len(held_eps)} held-out episodes of "
+          f"{str(data_dir)!r}", flush=True)
+    data = load_device_data(ds, train_eps, embed, phrasings=phrasings)
+    print(f"[jvf] {what}: encoding {int(np.prod(data['images'].shape[:2]))} frames with the frozen encoder",
+          flush=True)
+    return {"manifest": manifest, "enc_params": enc_params, "ecfg": ecfg, "ds": ds, "digest": digest,
+            "train_eps": train_eps, "held_eps": held_eps, "embed": embed, "data": data,
+            "z": encode_episodes(enc_params, ecfg, data["images"])}
+
+
+def baseline_meta(train_config, data_dir, src: dict, command: str | None = None, **more) -> dict:
+    """The checkpoint ``extra`` of a model trained on ``frozen_latent_episodes``'s ``src``: its training config,
+    the dataset and its digest, the episode ranges and the provenance (command, git revision)."""
+    held = src["held_eps"]
+    return {"train_config": dataclasses.asdict(train_config), "data_dir": str(data_dir), "data_digest": src["digest"],
+            "train_episodes": [int(src["train_eps"][0]), int(src["train_eps"][-1]) + 1],
+            "heldout_episodes": [int(held[0]), int(held[-1]) + 1] if len(held) else [],
+            **more, "provenance": logs.provenance(command)}
+
+
+def train_on_device_data(name: str, model_cfg, sc: StageConfig, params, loss_fn, batch, key: Array, *,
+                         progress: bool = True, labels_fn=None) -> tuple[dict, dict]:
+    """A stage-like training run outside the pipeline's stages (the baselines'): ``loss_fn(params, batch, key)``
+    draws its own examples from ``batch`` (device arrays) under jit. -> (params, metrics); PipelineError on
+    non-finite metrics."""
+    params, metrics, _ = _train_with(name, model_cfg, sc, params, loss_fn, batch, key, progress=progress,
+                                     log_every=max(1, min(100, sc.steps)), labels_fn=labels_fn)
+    return params, metrics
+
+
 def _read_manifest(out: Path) -> dict:
     p = out / MANIFEST
     if p.is_file():

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 # jvf.mpc.PLANNERS, kept here so --help needs no jax import
-PLANNERS = ("select", "guided", "cem", "cem-image", "cem-lang")
+PLANNERS = ("select", "guided", "cem", "cem-image", "cem-lang", "bc")
 GUIDE_SCORES = ("logit", "log_prob")  # jvf.planners.guided.GUIDE_SCORES, kept here so --help needs no jax import
 EXIT_USAGE, EXIT_MISSING = 2, 2
 CHECKPOINT_ROOT = Path(__file__).resolve().parent.parent / "checkpoints"

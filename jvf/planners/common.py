@@ -12,6 +12,7 @@ Function signatures (one example; planners vmap over K):
   guided_propose(params, key, z, s, guide_fn, num_steps, alpha_schedule, at_clean_estimate) -> (u [H, 7], info) | None
       guide_fn(u [H, 7], tau []) -> [] ; info should hold "grad" [S, H, 7] (the gradients used)
   disagreement(params, z [N, D], goal) -> [] | None            ensemble std (penalised in select)
+  policy(params, key, z, s, c [384]) -> u [H, 7] | None         language-conditioned policy sample (B3, planner bc)
 """
 from __future__ import annotations
 
@@ -40,10 +41,11 @@ class Models:
     propose: Callable | None = None
     guided_propose: Callable | None = None
     disagreement: Callable | None = None
+    policy: Callable | None = None
 
     def tree_flatten(self):
         return (self.params,), (self.rollout, self.terminal, self.trajectory, self.propose, self.guided_propose,
-                                self.disagreement)
+                                self.disagreement, self.policy)
 
     @classmethod
     def tree_unflatten(cls, aux, children):
@@ -188,16 +190,33 @@ def _jvf_functions(wm_cfg, value_cfg, flow_cfg, flow_steps: int, disagreement_on
     return rollout, terminal, trajectory, propose, guided_propose, disagreement
 
 
+@functools.lru_cache(maxsize=None)
+def _policy_function(policy_cfg, flow_steps: int):
+    from jvf import policy as policy_mod
+
+    def policy(p, key, z, s, c):
+        return policy_mod.sample(p["policy"], policy_cfg, key, z, s, c, flow_steps)
+
+    return policy
+
+
 def from_jvf(wm_params, wm_cfg, value_params=None, value_cfg=None, flow_params=None, flow_cfg=None, *,
-             flow_steps: int = 10) -> Models:
-    """Models from jvf.world_model + jvf.value + jvf.flow. Params go into Models.params (passed, traced); configs are
-    closed over (static). The function set is cached per (configs, flow_steps), so rebuilding with new params reuses
-    compiled planners. value/flow may be None (e.g. B1 CEM with the image objective needs only the world model)."""
-    if (value_params is None) != (value_cfg is None) or (flow_params is None) != (flow_cfg is None):
-        raise ValueError("pass params and config together (value_params/value_cfg, flow_params/flow_cfg)")
+             flow_steps: int = 10, policy_params=None, policy_cfg=None) -> Models:
+    """Models from jvf.world_model + jvf.value + jvf.flow (+ jvf.policy for B3). Params go into Models.params
+    (passed, traced); configs are closed over (static). The function set is cached per (configs, flow_steps), so
+    rebuilding with new params reuses compiled planners. value/flow may be None (e.g. B1 CEM with the image objective
+    needs only the world model)."""
+    if ((value_params is None) != (value_cfg is None) or (flow_params is None) != (flow_cfg is None)
+            or (policy_params is None) != (policy_cfg is None)):
+        raise ValueError("pass params and config together (value_params/value_cfg, flow_params/flow_cfg, "
+                         "policy_params/policy_cfg)")
     rollout, terminal, trajectory, propose, guided_propose, disagreement = _jvf_functions(
         wm_cfg, value_cfg, flow_cfg, int(flow_steps), "v")
     if value_cfg is None:
         terminal = trajectory = disagreement = None
     params = {"wm": wm_params, "value": value_params, "flow": flow_params}
-    return Models(params, rollout, terminal, trajectory, propose, guided_propose, disagreement)
+    policy = None
+    if policy_cfg is not None:
+        params["policy"] = policy_params
+        policy = _policy_function(policy_cfg, int(flow_steps))
+    return Models(params, rollout, terminal, trajectory, propose, guided_propose, disagreement, policy)
