@@ -12,7 +12,7 @@ export JAX_COMPILATION_CACHE_DIR ?= $(HOME)/.cache/jvf/jax
 export PYTHONUNBUFFERED := 1
 
 .PHONY: install test demo bench bench-env bench-data bench-wm bench-prior bench-plan bench-value data expert-eval env-grid clean \
-	synth-scenes train-world-model train-prior train-value train-all train-align eval-offline eval-closed-loop text-table soak
+	synth-scenes train-world-model train-prior train-value train-all train-align train-policy eval-offline eval-closed-loop text-table soak
 
 $(STAMP): pyproject.toml
 	@echo "[jvf] installing into $(VENV) (first run only)"
@@ -91,6 +91,11 @@ train-all: $(DATA_DIR)/manifest.json
 # Baseline B2's language-to-latent aligner (jvf.align) on CKPT_DIR's frozen encoder -> $(CKPT_DIR)/align/
 train-align: $(DATA_DIR)/manifest.json
 	$(PYTHON) -m jvf.align train --ckpt $(CKPT_DIR) --data $(DATA_DIR) $(if $(TEXT_TABLE),--text-table $(TEXT_TABLE)) \
+		$(if $(FORCE),--force)
+
+# Baseline B3's language-conditioned flow policy (jvf.policy) on CKPT_DIR's frozen encoder -> $(CKPT_DIR)/policy/
+train-policy: $(DATA_DIR)/manifest.json
+	$(PYTHON) -m jvf.policy train --ckpt $(CKPT_DIR) --data $(DATA_DIR) $(if $(TEXT_TABLE),--text-table $(TEXT_TABLE)) \
 		$(if $(FORCE),--force)
 
 eval-offline: $(STAMP)

@@ -24,7 +24,6 @@ A against two references, copy (z_g_hat = z_t: nothing moves) and the mean goal 
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 from pathlib import Path
@@ -240,42 +239,11 @@ def load(ckpt_dir: str | Path):
     return jax.tree_util.tree_map(jnp.asarray, params), cfg
 
 
-def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m jvf.align", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    t = sub.add_parser("train", help="train the language-to-latent aligner of a checkpoint directory")
-    t.add_argument("--ckpt", required=True, help="a jvf.pipeline checkpoint directory (its encoder is used)")
-    t.add_argument("--data", required=True, help="a jvf.data dataset directory")
-    t.add_argument("--text-table", default=None, help="precomputed MiniLM table (jvf.language table)")
-    d = AlignTrainConfig()
-    t.add_argument("--steps", type=int, default=d.steps)
-    t.add_argument("--batch", type=int, default=d.batch)
-    t.add_argument("--lr", type=float, default=d.lr)
-    t.add_argument("--paraphrase-prob", type=float, default=d.paraphrase_prob)
-    t.add_argument("--seed", type=int, default=d.seed)
-    t.add_argument("--force", action="store_true", help="replace an existing aligner checkpoint")
-    t.add_argument("--no-progress", action="store_true")
-    return ap
-
-
 def main(argv=None) -> int:
-    import json
+    from jvf import pipeline
 
-    from jvf import checkpoint
-
-    args = _parser().parse_args(argv)
-    try:
-        tcfg = AlignTrainConfig(steps=args.steps, batch=args.batch, lr=args.lr,
-                                paraphrase_prob=args.paraphrase_prob, seed=args.seed)
-        cmd = "python -m jvf.align " + " ".join(sys.argv[1:] if argv is None else argv)
-        metrics = train(args.ckpt, args.data, tcfg=tcfg, text_table=args.text_table, force=args.force,
-                        progress=not args.no_progress, command=cmd)
-    except (AlignError, ValueError, checkpoint.CheckpointError) as e:
-        print(f"jvf.align: error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(metrics, indent=1))
-    return 0
+    return pipeline.baseline_train_main(argv, module="jvf.align", doc=__doc__, what="the language-to-latent aligner of a checkpoint directory",
+                                        train_fn=train, config_cls=AlignTrainConfig)
 
 
 if __name__ == "__main__":

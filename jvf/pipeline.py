@@ -1315,6 +1315,37 @@ def baseline_meta(train_config, data_dir, src: dict, command: str | None = None,
             **more, "provenance": logs.provenance(command)}
 
 
+def baseline_train_main(argv, *, module: str, doc: str, what: str, train_fn, config_cls) -> int:
+    """``python -m <module> train --ckpt DIR --data DIR ...`` for a model trained on a checkpoint's frozen encoder
+    (``jvf.align``, ``jvf.policy``): the flags are ``config_cls``'s fields (steps, batch, lr, paraphrase_prob, seed)
+    with its defaults; ``train_fn(ckpt, data, tcfg=, text_table=, force=, progress=, command=)`` -> metrics (printed
+    as JSON). A bad input prints "<module>: error: ..." and returns 2."""
+    defaults = config_cls()
+    ap = argparse.ArgumentParser(prog=f"python -m {module}", description=doc,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    t = ap.add_subparsers(dest="cmd", required=True).add_parser("train", help=f"train {what}")
+    t.add_argument("--ckpt", required=True, help="a jvf.pipeline checkpoint directory (its encoder is used)")
+    t.add_argument("--data", required=True, help="a jvf.data dataset directory")
+    t.add_argument("--text-table", default=None, help="precomputed MiniLM table (jvf.language table)")
+    flags = ("steps", "batch", "lr", "paraphrase_prob", "seed")
+    for name in flags:
+        v = getattr(defaults, name)
+        t.add_argument("--" + name.replace("_", "-"), type=type(v), default=v)
+    t.add_argument("--force", action="store_true", help="replace an existing checkpoint")
+    t.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        tcfg = config_cls(**{name: getattr(args, name) for name in flags})
+        cmd = f"python -m {module} " + " ".join(sys.argv[1:] if argv is None else argv)
+        metrics = train_fn(args.ckpt, args.data, tcfg=tcfg, text_table=args.text_table, force=args.force,
+                           progress=not args.no_progress, command=cmd)
+    except (ValueError, checkpoint.CheckpointError) as e:  # the modules' errors are ValueErrors
+        print(f"{module}: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(metrics, indent=1))
+    return 0
+
+
 def train_on_device_data(name: str, model_cfg, sc: StageConfig, params, loss_fn, batch, key: Array, *,
                          progress: bool = True, labels_fn=None) -> tuple[dict, dict]:
     """A stage-like training run outside the pipeline's stages (the baselines'): ``loss_fn(params, batch, key)``

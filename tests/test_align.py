@@ -5,13 +5,12 @@ The aligner is trained on the tiny pipeline run's dataset into a copy of its che
 the B1 test's program shapes (one episode, K = 4, 4 actions per plan), so the compilation cache serves both."""
 from __future__ import annotations
 
-import shutil
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import tiny_baselines
 from jvf import align, mpc, plan
 
 
@@ -72,17 +71,9 @@ def test_aligner_fits_a_text_dependent_goal():
 
 @pytest.fixture(scope="module")
 def b2(tiny_run, tmp_path_factory):
-    import envs
-
-    ds, ckpt, _, _ = tiny_run
-    ck = tmp_path_factory.mktemp("b2") / "drawer"
-    shutil.copytree(ckpt, ck, ignore=shutil.ignore_patterns("train_state"))
-    metrics = align.train(ck, ds, tcfg=align.AlignTrainConfig(steps=30, batch=8), progress=False, command="test")
-    agent = mpc.load_agent(ck, "cem-lang", K=4)
-    env = envs.make("drawer", episode_steps=6)
-    print("\n[jvf tests] compiling the B2 programs (aligned goal latents; MPC with the image objective)...", flush=True)
-    runner = mpc.Runner(env, agent, mpc.MPCConfig(execute=4, image_size=agent.encoder.cfg.image_size))
-    return ck, metrics, runner, runner.run(jax.random.key(3), 1)
+    ck, metrics = tiny_baselines.trained_copy(tiny_run, tmp_path_factory, "b2", align.train,
+                                              align.AlignTrainConfig(steps=30, batch=8))
+    return (ck, metrics) + tiny_baselines.one_episode(ck, "cem-lang", "B2 (aligned goal latents; image-objective MPC)")
 
 
 def test_align_train_writes_a_checkpoint_with_provenance_and_refuses_to_overwrite(b2, tiny_run):

@@ -4,15 +4,15 @@ the CLI on the tiny checkpoints (one episode, 4 actions per plan: one compiled M
 from __future__ import annotations
 
 import dataclasses
-import shutil
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import tiny_baselines
 from jvf import flow as flow_mod
-from jvf import mpc, plan, planners, policy
+from jvf import plan, planners, policy
 
 
 def test_policy_follows_the_text():
@@ -89,17 +89,9 @@ def test_bc_planner_runs_the_policy_chunk_and_scores_it_for_the_logs():
 
 @pytest.fixture(scope="module")
 def b3(tiny_run, tmp_path_factory):
-    import envs
-
-    ds, ckpt, _, _ = tiny_run
-    ck = tmp_path_factory.mktemp("b3") / "drawer"
-    shutil.copytree(ckpt, ck, ignore=shutil.ignore_patterns("train_state"))
-    metrics = policy.train(ck, ds, tcfg=policy.PolicyTrainConfig(steps=20, batch=8), progress=False, command="test")
-    agent = mpc.load_agent(ck, "bc")
-    env = envs.make("drawer", episode_steps=6)
-    print("\n[jvf tests] compiling the B3 program (MPC with the language-conditioned policy)...", flush=True)
-    runner = mpc.Runner(env, agent, mpc.MPCConfig(execute=4, image_size=agent.encoder.cfg.image_size))
-    return ck, metrics, runner, runner.run(jax.random.key(3), 1)
+    ck, metrics = tiny_baselines.trained_copy(tiny_run, tmp_path_factory, "b3", policy.train,
+                                              policy.PolicyTrainConfig(steps=20, batch=8))
+    return (ck, metrics) + tiny_baselines.one_episode(ck, "bc", "B3 (MPC with the language-conditioned policy)")
 
 
 def test_policy_train_writes_a_checkpoint_and_refuses_to_overwrite(b3, tiny_run):
