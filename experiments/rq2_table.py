@@ -3,8 +3,8 @@
     python -m experiments.rq2_table experiments/results/rq2_equal_compute_drawer_gpu
 
 Reads <dir>/rq2_<env>_<run>_<budget>_seed<S>.json (experiments.closed_loop output, one planner each; run is select,
-cem, cemdata or cemimage, baseline B1) and prints one row per run, budget and seed, then a pooled row per run and budget over its complete
-seeds. Each row has the successes with the 95% Wilson interval, mean episode steps, ms per MPC iteration with the
+cem, cemdata, cemimage (baseline B1) or cemlang (B2)) and prints one row per run, budget and seed, then a pooled row
+per run and budget over its complete seeds. Each row has the successes with the 95% Wilson interval, mean episode steps, ms per MPC iteration with the
 device that ran it, and what the chosen chunks were (``chosen_plans``: the value's mean predicted success of the chosen
 chunk, the mean |xyz| and |gripper| of the executed actions; blank for results written before it existed). Against
 select at the same budget and seeds it gives Fisher's exact test (two-sided; the seed fixes the scenes and
@@ -23,9 +23,10 @@ from scipy import stats
 from experiments.common import closed_loop_results
 from jvf.evaluate import wilson
 
-NAME = re.compile(r"^rq2_(?P<env>[a-z]+)_(?P<run>select|cemdata|cemimage|cem)_(?P<budget>\d+)_seed(?P<seed>\d+)\.json$")
-PLANNER = {"select": "select", "cem": "cem", "cemdata": "cem", "cemimage": "cem-image"}  # run -> the JSON's planner
-ORDER = ("select", "cem", "cemdata", "cemimage")
+NAME = re.compile(r"^rq2_(?P<env>[a-z]+)_(?P<run>select|cemdata|cemimage|cemlang|cem)_(?P<budget>\d+)_seed(?P<seed>\d+)\.json$")
+# run -> the JSON's planner
+PLANNER = {"select": "select", "cem": "cem", "cemdata": "cem", "cemimage": "cem-image", "cemlang": "cem-lang"}
+ORDER = ("select", "cem", "cemdata", "cemimage", "cemlang")
 
 
 def load(folder: Path) -> dict:

@@ -228,22 +228,17 @@ def train(ckpt_dir: str | Path, data_dir: str | Path, *, cfg: AlignConfig | None
 
 def load(ckpt_dir: str | Path):
     """-> (params, AlignConfig) of ``ckpt_dir/align``; CheckpointError if it is missing or corrupt."""
-    from jvf import checkpoint
+    from jvf import pipeline
 
-    d = Path(ckpt_dir) / STAGE
-    if checkpoint.latest_step(str(d)) is None:
-        raise checkpoint.CheckpointError(
-            f"no aligner checkpoint under {str(d)!r} (planner cem-lang, baseline B2, needs one): train it with "
-            f"`python -m jvf.align train --ckpt {ckpt_dir} --data DATA_DIR`")
-    params, cfg, _ = checkpoint.load(str(d), cfg_cls=AlignConfig)
-    return jax.tree_util.tree_map(jnp.asarray, params), cfg
+    return pipeline.load_baseline(ckpt_dir, STAGE, AlignConfig, "planner cem-lang, baseline B2,", "jvf.align")
 
 
 def main(argv=None) -> int:
     from jvf import pipeline
 
-    return pipeline.baseline_train_main(argv, module="jvf.align", doc=__doc__, what="the language-to-latent aligner of a checkpoint directory",
-                                        train_fn=train, config_cls=AlignTrainConfig)
+    return pipeline.baseline_train_main(argv, module="jvf.align", doc=__doc__, train_fn=train,
+                                        what="the language-to-latent aligner of a checkpoint directory",
+                                        config_cls=AlignTrainConfig)
 
 
 if __name__ == "__main__":

@@ -1315,6 +1315,18 @@ def baseline_meta(train_config, data_dir, src: dict, command: str | None = None,
             **more, "provenance": logs.provenance(command)}
 
 
+def load_baseline(ckpt_dir: str | os.PathLike, stage: str, cfg_cls, needed_by: str, module: str):
+    """-> (params, cfg) of a baseline's checkpoint ``ckpt_dir/stage`` (``jvf.align``, ``jvf.policy``). A missing
+    one raises CheckpointError saying who needs it and the command that trains it; a corrupt one, jvf.checkpoint's."""
+    d = Path(ckpt_dir) / stage
+    if checkpoint.latest_step(str(d)) is None:
+        raise checkpoint.CheckpointError(
+            f"no {stage} checkpoint under {str(d)!r} ({needed_by} needs one): train it with "
+            f"`python -m {module} train --ckpt {ckpt_dir} --data DATA_DIR`")
+    params, cfg, _ = checkpoint.load(str(d), cfg_cls=cfg_cls)
+    return jax.tree_util.tree_map(jnp.asarray, params), cfg
+
+
 def baseline_train_main(argv, *, module: str, doc: str, what: str, train_fn, config_cls) -> int:
     """``python -m <module> train --ckpt DIR --data DIR ...`` for a model trained on a checkpoint's frozen encoder
     (``jvf.align``, ``jvf.policy``): the flags are ``config_cls``'s fields (steps, batch, lr, paraphrase_prob, seed)

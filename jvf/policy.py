@@ -158,26 +158,25 @@ def train(ckpt_dir: str | Path, data_dir: str | Path, *, tcfg: PolicyTrainConfig
 
 
 def load(ckpt_dir: str | Path):
-    """-> (params, FlowConfig) of ``ckpt_dir/policy``; CheckpointError if it is missing or corrupt."""
-    from jvf import checkpoint
+    """-> (params, FlowConfig) of ``ckpt_dir/policy``; CheckpointError if it is missing, corrupt or not a
+    language-conditioned flow."""
+    from jvf import checkpoint, pipeline
 
-    d = Path(ckpt_dir) / STAGE
-    if checkpoint.latest_step(str(d)) is None:
-        raise checkpoint.CheckpointError(
-            f"no policy checkpoint under {str(d)!r} (planner bc, baseline B3, needs one): train it with "
-            f"`python -m jvf.policy train --ckpt {ckpt_dir} --data DATA_DIR`")
-    params, cfg, _ = checkpoint.load(str(d), cfg_cls=flow_mod.FlowConfig)
+    params, cfg = pipeline.load_baseline(ckpt_dir, STAGE, flow_mod.FlowConfig, "planner bc, baseline B3,",
+                                         "jvf.policy")
     if cfg.state_dim <= TEXT_DIM:
-        raise checkpoint.CheckpointError(f"{str(d)!r} holds a flow with state_dim {cfg.state_dim}: not a "
-                                         f"language-conditioned policy (state + {TEXT_DIM}-d text)")
-    return jax.tree_util.tree_map(jnp.asarray, params), cfg
+        raise checkpoint.CheckpointError(f"{str(Path(ckpt_dir) / STAGE)!r} holds a flow with state_dim "
+                                         f"{cfg.state_dim}: not a language-conditioned policy (state + "
+                                         f"{TEXT_DIM}-d text)")
+    return params, cfg
 
 
 def main(argv=None) -> int:
     from jvf import pipeline
 
-    return pipeline.baseline_train_main(argv, module="jvf.policy", doc=__doc__, what="the language-conditioned flow policy of a checkpoint directory",
-                                        train_fn=train, config_cls=PolicyTrainConfig)
+    return pipeline.baseline_train_main(argv, module="jvf.policy", doc=__doc__, train_fn=train,
+                                        what="the language-conditioned flow policy of a checkpoint directory",
+                                        config_cls=PolicyTrainConfig)
 
 
 if __name__ == "__main__":

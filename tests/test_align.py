@@ -117,12 +117,12 @@ def test_cem_lang_reads_the_language(b2):
 
 def test_cem_lang_without_an_aligner_is_a_clear_error(tiny_run, tmp_path, capsys):
     _, ckpt, _, _ = tiny_run
-    with pytest.raises(Exception, match="no aligner checkpoint.*python -m jvf.align train"):
+    with pytest.raises(Exception, match="no align checkpoint.*python -m jvf.align train"):
         mpc.load_agent(ckpt, "cem-lang", K=4)
     argv = ["--env", "drawer", "--planner", "cem-lang", "--checkpoints", str(ckpt.parent), "--K", "4",
             "--log", str(tmp_path / "x.mcap")]
     assert plan.main(argv) != 0
-    assert "no aligner checkpoint" in capsys.readouterr().err
+    assert "no align checkpoint" in capsys.readouterr().err
     assert not (tmp_path / "x.mcap").exists()
 
 

@@ -59,3 +59,29 @@ def test_shipped_manifest_and_stages(env):
         assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(params)), stage
     ev = man["evaluation"]
     assert ev["provenance"]["git_revision"] and {"world_model", "probe", "value", "prior"} <= set(ev)
+
+
+BASELINES = sorted((p.parent.parent.name, p.parent.name) for stage in ("align", "policy")
+                   for p in ROOT.glob(f"*/{stage}/latest"))
+
+
+@pytest.mark.parametrize("env,stage", BASELINES)
+def test_shipped_baseline_checkpoints(env, stage):
+    """A shipped B2 aligner (align/) or B3 policy (policy/) loads, has the shapes its config's init gives, was
+    trained by its module's command at a recorded revision on the data of the env's manifest, and says how it did."""
+    from jvf import align, policy
+
+    d = ROOT / env
+    man = json.loads((d / pipeline.MANIFEST).read_text())
+    mod, init = {"align": (align, align.init), "policy": (policy, flow.init)}[stage]
+    params, cfg = mod.load(d)
+    like = jax.eval_shape(lambda k: init(k, cfg), jax.random.key(0))
+    assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(like)
+    assert all(np.shape(a) == b.shape for a, b in zip(jax.tree_util.tree_leaves(params),
+                                                       jax.tree_util.tree_leaves(like)))
+    meta = checkpoint.read_meta(str(d / stage))
+    prov = meta["extra"]["provenance"]
+    assert prov["command"].startswith(f"python -m jvf.{stage} train --ckpt checkpoints/{env}")
+    assert REV.match(prov["git_revision"]) and meta["extra"]["data_digest"] == man["data_digest"]
+    assert meta["extra"]["train_episodes"] == man["train_episodes"]
+    assert np.isfinite(meta["metrics"]["train"]["loss"]) and "heldout" in meta["metrics"]
