@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jvf import nn
+from jvf import nn, pipeline
 
 Array = jax.Array
 STAGE = "align"  # the checkpoint folder under a jvf.pipeline checkpoint directory
@@ -62,20 +62,11 @@ class AlignConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class AlignTrainConfig:
+class AlignTrainConfig(pipeline.BaselineTrainConfig):
     steps: int = 3000
-    batch: int = 64
     lr: float = 1e-3
     warmup: int = 100
     weight_decay: float = 1e-4
-    paraphrase_prob: float = 0.5
-    seed: int = 0
-
-    def __post_init__(self):
-        if self.steps < 1 or self.batch < 1:
-            raise ValueError(f"steps and batch must be >= 1, got {self.steps}, {self.batch}")
-        if not 0.0 <= self.paraphrase_prob <= 1.0:
-            raise ValueError(f"paraphrase_prob must be in [0, 1], got {self.paraphrase_prob}")
 
 
 def init(key: Array, cfg: AlignConfig) -> dict:
@@ -170,7 +161,7 @@ def train(ckpt_dir: str | Path, data_dir: str | Path, *, cfg: AlignConfig | None
     """Train the aligner on ``data_dir`` with the frozen encoder of ``ckpt_dir`` and save it to ``ckpt_dir/align``.
     Training and held-out episodes are the checkpoint manifest's (``train_episodes``/``heldout_episodes``), so the
     aligner is judged on episodes no stage trained on. -> the checkpoint's metrics."""
-    from jvf import checkpoint, pipeline
+    from jvf import checkpoint
 
     out = Path(ckpt_dir) / STAGE
     if checkpoint.latest_step(str(out)) is not None and not force:
@@ -206,10 +197,8 @@ def train(ckpt_dir: str | Path, data_dir: str | Path, *, cfg: AlignConfig | None
 
     print(f"[jvf] align: {len(pairs)} (episode, instruction) goal pairs, {nn.count_params(params):,} parameters",
           flush=True)
-    sc = pipeline.StageConfig(steps=tcfg.steps, batch=tcfg.batch, lr=tcfg.lr, warmup=tcfg.warmup,
-                              weight_decay=tcfg.weight_decay)
     try:
-        params, last = pipeline.train_on_device_data("align", cfg, sc, params, batch_loss, dev,
+        params, last = pipeline.train_on_device_data("align", cfg, tcfg.stage(), params, batch_loss, dev,
                                                      jax.random.fold_in(key, 1), progress=progress)
     except pipeline.PipelineError as e:
         raise AlignError(f"{e}; nothing was saved") from None
@@ -228,14 +217,10 @@ def train(ckpt_dir: str | Path, data_dir: str | Path, *, cfg: AlignConfig | None
 
 def load(ckpt_dir: str | Path):
     """-> (params, AlignConfig) of ``ckpt_dir/align``; CheckpointError if it is missing or corrupt."""
-    from jvf import pipeline
-
     return pipeline.load_baseline(ckpt_dir, STAGE, AlignConfig, "planner cem-lang, baseline B2,", "jvf.align")
 
 
 def main(argv=None) -> int:
-    from jvf import pipeline
-
     return pipeline.baseline_train_main(argv, module="jvf.align", doc=__doc__, train_fn=train,
                                         what="the language-to-latent aligner of a checkpoint directory",
                                         config_cls=AlignTrainConfig)

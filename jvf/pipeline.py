@@ -1305,6 +1305,29 @@ def frozen_latent_episodes(ckpt_dir: str | os.PathLike, data_dir: str | os.PathL
             "z": encode_episodes(enc_params, ecfg, data["images"])}
 
 
+@dataclasses.dataclass(frozen=True)
+class BaselineTrainConfig:
+    """How a model on top of a checkpoint's frozen encoder trains (``jvf.align``, ``jvf.policy`` subclass it with
+    their own defaults): optimiser settings, the share of texts re-phrased per step, the seed."""
+    steps: int = 2000
+    batch: int = 64
+    lr: float = 5e-4
+    warmup: int = 50
+    weight_decay: float = 0.04
+    paraphrase_prob: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.steps < 1 or self.batch < 1:
+            raise ValueError(f"steps and batch must be >= 1, got {self.steps}, {self.batch}")
+        if not 0.0 <= self.paraphrase_prob <= 1.0:
+            raise ValueError(f"paraphrase_prob must be in [0, 1], got {self.paraphrase_prob}")
+
+    def stage(self) -> StageConfig:
+        return StageConfig(steps=self.steps, batch=self.batch, lr=self.lr, warmup=self.warmup,
+                           weight_decay=self.weight_decay)
+
+
 def baseline_meta(train_config, data_dir, src: dict, command: str | None = None, **more) -> dict:
     """The checkpoint ``extra`` of a model trained on ``frozen_latent_episodes``'s ``src``: its training config,
     the dataset and its digest, the episode ranges and the provenance (command, git revision)."""

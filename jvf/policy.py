@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jvf import flow as flow_mod
+from jvf import pipeline
 
 Array = jax.Array
 STAGE = "policy"
@@ -39,20 +40,8 @@ class PolicyError(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
-class PolicyTrainConfig:
-    steps: int = 2000
-    batch: int = 64
-    lr: float = 5e-4
-    warmup: int = 50
-    weight_decay: float = 0.04
-    paraphrase_prob: float = 0.5
-    seed: int = 0
-
-    def __post_init__(self):
-        if self.steps < 1 or self.batch < 1:
-            raise ValueError(f"steps and batch must be >= 1, got {self.steps}, {self.batch}")
-        if not 0.0 <= self.paraphrase_prob <= 1.0:
-            raise ValueError(f"paraphrase_prob must be in [0, 1], got {self.paraphrase_prob}")
+class PolicyTrainConfig(pipeline.BaselineTrainConfig):
+    """The prior's training settings (``pipeline`` config small: 2,000 steps of 64 at 5e-4)."""
 
 
 def config_for(prior_cfg: flow_mod.FlowConfig) -> flow_mod.FlowConfig:
@@ -84,8 +73,6 @@ def normalizer(u: np.ndarray, s: np.ndarray) -> dict:
 def loss_fn(cfg: flow_mod.FlowConfig, batch_size: int, paraphrase_prob: float):
     """loss(params, dev, key) with dev = {"z" [E, T+1, N, D], and load_device_data's "actions", "states", "valid",
     "text", "instruction" (+ "text_spec", "text_table" for paraphrases)}: expert chunks, own-instruction texts."""
-    from jvf import pipeline
-
     H = cfg.H
 
     def loss(params, dev, key):
@@ -108,7 +95,7 @@ def train(ckpt_dir: str | Path, data_dir: str | Path, *, tcfg: PolicyTrainConfig
           command: str | None = None) -> dict:
     """Train the B3 policy on ``data_dir`` (the manifest's training episodes) with the frozen encoder of ``ckpt_dir``
     and the architecture of its prior; save it to ``ckpt_dir/policy``. -> its metrics (the held-out flow loss too)."""
-    from jvf import checkpoint, pipeline
+    from jvf import checkpoint
 
     out = Path(ckpt_dir) / STAGE
     if checkpoint.latest_step(str(out)) is not None and not force:
@@ -132,11 +119,9 @@ def train(ckpt_dir: str | Path, data_dir: str | Path, *, tcfg: PolicyTrainConfig
     keep = ("actions", "states", "valid", "text", "instruction") + (
         ("text_spec", "text_table") if tcfg.paraphrase_prob > 0 else ())
     dev = {k: data[k] for k in keep} | {"z": jnp.asarray(src["z"])}
-    sc = pipeline.StageConfig(steps=tcfg.steps, batch=tcfg.batch, lr=tcfg.lr, warmup=tcfg.warmup,
-                              weight_decay=tcfg.weight_decay)
     try:
         params, last = pipeline.train_on_device_data(
-            "policy", cfg, sc, params, loss_fn(cfg, tcfg.batch, tcfg.paraphrase_prob), dev,
+            "policy", cfg, tcfg.stage(), params, loss_fn(cfg, tcfg.batch, tcfg.paraphrase_prob), dev,
             jax.random.fold_in(key, 1), progress=progress, labels_fn=flow_mod.freeze_norm)
     except pipeline.PipelineError as e:
         raise PolicyError(f"{e}; nothing was saved") from None
@@ -160,7 +145,7 @@ def train(ckpt_dir: str | Path, data_dir: str | Path, *, tcfg: PolicyTrainConfig
 def load(ckpt_dir: str | Path):
     """-> (params, FlowConfig) of ``ckpt_dir/policy``; CheckpointError if it is missing, corrupt or not a
     language-conditioned flow."""
-    from jvf import checkpoint, pipeline
+    from jvf import checkpoint
 
     params, cfg = pipeline.load_baseline(ckpt_dir, STAGE, flow_mod.FlowConfig, "planner bc, baseline B3,",
                                          "jvf.policy")
@@ -172,8 +157,6 @@ def load(ckpt_dir: str | Path):
 
 
 def main(argv=None) -> int:
-    from jvf import pipeline
-
     return pipeline.baseline_train_main(argv, module="jvf.policy", doc=__doc__, train_fn=train,
                                         what="the language-conditioned flow policy of a checkpoint directory",
                                         config_cls=PolicyTrainConfig)
