@@ -137,9 +137,9 @@ def evaluate(params, cfg: AlignConfig, z: np.ndarray, text: np.ndarray, pairs: n
     z [E, T+1, N, D], text [E, J, 384], pairs [P, 3]; mean_goal [N, D] (the training pairs' mean goal latent)."""
     f = jax.jit(jax.vmap(lambda zz, cc: apply(params, cfg, zz, cc)))
     out = {"pairs": int(len(pairs))}
-    for name, ts in (("t0", [np.zeros(len(pairs), np.int64)]), ("all_t", None)):
+    for name, every_t in (("t0", False), ("all_t", True)):
         rows = [(e, j, t_star, t) for e, j, t_star in pairs
-                for t in ([0] if ts is not None else range(int(t_star) + 1))]
+                for t in (range(int(t_star) + 1) if every_t else [0])]
         if not rows:
             continue
         e, j, ts_, t = (np.asarray(x) for x in zip(*rows))

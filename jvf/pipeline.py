@@ -1248,16 +1248,19 @@ def encode_episodes(enc_params, ecfg: enc.EncoderConfig, images, chunk: int = 25
     """images [E, T+1, h, w, 3] u8 -> z [E, T+1, N, D] f32 (host) with the frozen encoder, ``chunk`` frames at a
     time (one compiled shape: the last chunk is padded)."""
     flat = jnp.asarray(images).reshape((-1,) + tuple(images.shape[2:]))
-    f = jax.jit(lambda x: encode_frames(enc_params, ecfg, x))
     parts = []
     for i in range(0, flat.shape[0], chunk):
         part = flat[i:i + chunk]
         n = part.shape[0]
         if n < chunk:
             part = jnp.concatenate([part, jnp.zeros((chunk - n,) + part.shape[1:], part.dtype)])
-        parts.append(np.asarray(f(part))[:n])
+        parts.append(np.asarray(_encode_frames_jit(enc_params, ecfg, part))[:n])
     z = np.concatenate(parts)
     return z.reshape(tuple(images.shape[:2]) + z.shape[1:])
+
+
+# params are arguments (not constants baked into the program), so every call with the same config reuses one program
+_encode_frames_jit = jax.jit(encode_frames, static_argnums=1)
 
 
 def frozen_latent_episodes(ckpt_dir: str | os.PathLike, data_dir: str | os.PathLike, what: str, *,
