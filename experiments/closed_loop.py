@@ -117,6 +117,10 @@ def main(argv=None) -> int:
     ap.add_argument("--trust-radius", type=float, default=None,
                     help="guided: keep each guided sample within this fraction of the action bounds of the unguided "
                          "prior sample from the same noise")
+    ap.add_argument("--objective", default="terminal", choices=("terminal", "trajectory", "image"),
+                    help="select, guided and cem: what scores a candidate; 'image' is B1's energy, the L1 distance of "
+                         "the imagined final latent to the scripted expert's goal frame (cem-image and cem-lang always "
+                         "use it). Select with 'image' ranks flow-prior candidates by B1's objective")
     ap.add_argument("--disagreement-penalty", type=float, default=0.0,
                     help="select and guided: score minus this times the value ensemble's disagreement")
     ap.add_argument("--seed", type=int, default=0)
@@ -155,7 +159,7 @@ def main(argv=None) -> int:
                       guide_dims=args.guide_dims, at_clean_estimate=args.at_clean_estimate,
                       guide_score=args.guide_score, trust_radius=args.trust_radius)
         try:
-            agent = mpc.load_agent(args.ckpt, planner, K=args.K, **kw)
+            agent = mpc.load_agent(args.ckpt, planner, K=args.K, objective=args.objective, **kw)
         except (mpc.AgentError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -193,7 +197,7 @@ def main(argv=None) -> int:
                                 "wilson95": [lo, hi], "mean_steps": float(np.mean(steps)),
                                 "wall_seconds": time.perf_counter() - t0,
                                 "iteration_ms_mean": 1e3 * float(np.mean(iters)) if iters else None,
-                                "batch": args.batch, "K": args.K, "execute": args.execute,
+                                "batch": args.batch, "K": agent.planner_cfg.K, "execute": args.execute,
                                 "wm_rollouts_per_plan": rollouts_per_plan(agent.planner_cfg),
                                 "planner_config": repr(agent.planner_cfg), "complete": done >= args.episodes,
                                 "outcomes": dict(outcomes), "chosen_plans": chosen_plans(plans, runner.image_goal),

@@ -3,11 +3,14 @@
     python -m experiments.rq2_table experiments/results/rq2_equal_compute_drawer_gpu
 
 Reads <dir>/rq2_<env>_<run>_<budget>_seed<S>.json (experiments.closed_loop output, one planner each; run is select,
-cem, cemdata, cemimage (baseline B1) or cemlang (B2)) and prints one row per run, budget and seed, then a pooled row
-per run and budget over its complete seeds. Each row has the successes with the 95% Wilson interval, mean episode steps, ms per MPC iteration with the
+cem, cemdata, cemimage (baseline B1), cemlang (B2), cemimagedata / cemlangdata (B1 / B2 with --cem-scale data), or selectimage (select with --objective
+image: flow-prior candidates ranked by B1's image energy)) and
+<dir>/rq2_<env>_bc_seed<S>.json (baseline B3, which ranks no candidates: its budget is its one scoring rollout) and
+prints one row per run, budget and seed, then a pooled row per run and budget over its complete seeds. Each row has the successes with the 95% Wilson interval, mean episode steps, ms per MPC iteration with the
 device that ran it, and what the chosen chunks were (``chosen_plans``: the value's mean predicted success of the chosen
 chunk, the mean |xyz| and |gripper| of the executed actions; blank for results written before it existed). Against
-select at the same budget and seeds it gives Fisher's exact test (two-sided; the seed fixes the scenes and
+select at the same budget and seeds (for B3, select at the smallest budget run on those seeds, named in the cell) it
+gives Fisher's exact test (two-sided; the seed fixes the scenes and
 instructions, but the JSONs hold no per-episode outcomes, so the test is the unpaired one). Cut runs (``complete``
 false) are marked and left out of the pooled rows and tests.
 """
@@ -23,16 +26,24 @@ from scipy import stats
 from experiments.common import closed_loop_results
 from jvf.evaluate import wilson
 
-NAME = re.compile(r"^rq2_(?P<env>[a-z]+)_(?P<run>select|cemdata|cemimage|cemlang|cem)_(?P<budget>\d+)_seed(?P<seed>\d+)\.json$")
+NAME = re.compile(r"^rq2_(?P<env>[a-z]+)_(?P<run>selectimage|select|cemimagedata|cemlangdata|cemdata|cemimage|cemlang|cem|bc)"
+                  r"(?:_(?P<budget>\d+))?_seed(?P<seed>\d+)\.json$")
 # run -> the JSON's planner
-PLANNER = {"select": "select", "cem": "cem", "cemdata": "cem", "cemimage": "cem-image", "cemlang": "cem-lang"}
-ORDER = ("select", "cem", "cemdata", "cemimage", "cemlang")
+PLANNER = {"select": "select", "cem": "cem", "cemdata": "cem", "cemimage": "cem-image", "cemlang": "cem-lang",
+           "cemimagedata": "cem-image", "cemlangdata": "cem-lang", "bc": "bc", "selectimage": "select"}
+ORDER = ("select", "cem", "cemdata", "cemimage", "cemimagedata", "cemlang", "cemlangdata", "selectimage", "bc")
+NO_BUDGET = ("bc",)  # runs named without a budget: B3 draws one chunk and scores it with one rollout
+
+
+def _name_ok(m) -> bool:
+    return (m["budget"] is None) == (m["run"] in NO_BUDGET)
 
 
 def load(folder: Path) -> dict:
     """-> {(run, budget, seed): (result dict, device)}; raises ValueError on a file that is not one."""
-    runs = {(m["run"], int(m["budget"]), int(m["seed"])): (res, doc.get("provenance", {}).get("device", "?"))
-            for m, doc, res in closed_loop_results(folder, "rq2_*_seed*.json", NAME, lambda m: PLANNER[m["run"]])}
+    runs = {(m["run"], int(m["budget"] or 1), int(m["seed"])): (res, doc.get("provenance", {}).get("device", "?"))
+            for m, doc, res in closed_loop_results(folder, "rq2_*_seed*.json", NAME, lambda m: PLANNER[m["run"]])
+            if _name_ok(m)}
     if not runs:
         raise ValueError(f"no rq2_<env>_<run>_<budget>_seed<S>.json files in {folder}")
     return runs
@@ -63,17 +74,27 @@ def table(runs: dict) -> str:
     def complete(key):
         return key in runs and bool(runs[key][0].get("complete"))
 
+    def base_budget(run, budget, seeds):
+        """select's budget to test against: the same, else (B3) the smallest with complete runs on all the seeds."""
+        if run not in NO_BUDGET:
+            return budget
+        found = sorted(b for r, b, _ in runs if r == "select" and all(complete(("select", b, s)) for s in seeds))
+        return found[0] if found else None
+
+    def vs(run, budget, bb, p):
+        return "" if bb is None else f"{p:.2g}" + (f" (select at {bb})" if bb != budget else "")
+
     for run, budget in groups:
         seeds = [s for r, b, s in keys if (r, b) == (run, budget)]
         for s in seeds:
             res, device = runs[(run, budget, s)]
             k, n = int(res["successes"]), int(res["episodes"])
             lo, hi = wilson(k, n)
-            base = ("select", budget, s)
+            bb = base_budget(run, budget, [s])
             p = ""
-            if run != "select" and complete((run, budget, s)) and complete(base):
-                rb = runs[base][0]
-                p = f"{_fisher(k, n, int(rb['successes']), int(rb['episodes'])):.2g}"
+            if run != "select" and complete((run, budget, s)) and complete(("select", bb, s)):
+                rb = runs[("select", bb, s)][0]
+                p = vs(run, budget, bb, _fisher(k, n, int(rb['successes']), int(rb['episodes'])))
             ms = res.get("iteration_ms_mean")
             ms_txt = f"{ms:.1f} ({device})" if ms is not None else f"({device})"
             note = "" if res.get("complete") else " (cut)"
@@ -85,10 +106,11 @@ def table(runs: dict) -> str:
             n = sum(int(runs[(run, budget, s)][0]["episodes"]) for s in full)
             lo, hi = wilson(k, n)
             p = ""
-            if run != "select" and all(complete(("select", budget, s)) for s in full):
-                kb = sum(int(runs[("select", budget, s)][0]["successes"]) for s in full)
-                nb = sum(int(runs[("select", budget, s)][0]["episodes"]) for s in full)
-                p = f"{_fisher(k, n, kb, nb):.2g}"
+            bb = base_budget(run, budget, full)
+            if run != "select" and all(complete(("select", bb, s)) for s in full):
+                kb = sum(int(runs[("select", bb, s)][0]["successes"]) for s in full)
+                nb = sum(int(runs[("select", bb, s)][0]["episodes"]) for s in full)
+                p = vs(run, budget, bb, _fisher(k, n, kb, nb))
             lines.append(f"| **{run}** | {budget} | pooled {','.join(map(str, full))} | **{k}/{n}** | "
                          f"{lo:.3f}-{hi:.3f} | | | | | {p} |")
     return "\n".join(lines)

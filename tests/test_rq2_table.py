@@ -18,7 +18,8 @@ def _write(folder, run, budget, seed, k, n, *, complete=True, plans=None):
     if plans is not None:
         res["chosen_plans"] = plans
     doc = {"provenance": {"device": "NVIDIA H200"}, "results": {rt.PLANNER[run]: res}}
-    (folder / f"rq2_drawer_{run}_{budget}_seed{seed}.json").write_text(json.dumps(doc))
+    name = f"rq2_drawer_{run}_seed{seed}.json" if budget is None else f"rq2_drawer_{run}_{budget}_seed{seed}.json"
+    (folder / name).write_text(json.dumps(doc))
 
 
 def test_table_rows_pool_and_fisher(tmp_path):
@@ -54,3 +55,24 @@ def test_bad_folders_are_refused(tmp_path, capsys):
     (tmp_path / "rq2_drawer_cem_64_seed1.json").write_text(json.dumps({"results": {"select": {}}}))
     assert rt.main([str(tmp_path)]) == 2
     assert "not a closed_loop result of planner 'cem'" in capsys.readouterr().err
+
+
+def test_b3_is_tested_against_the_smallest_select_budget(tmp_path):
+    """bc (B3) files carry no budget; its row reads budget 1 and its Fisher test names the select budget it used."""
+    for seed, (ks, kb) in enumerate(((99, 83), (100, 80)), start=1):
+        _write(tmp_path, "select", 64, seed, ks, 100)
+        _write(tmp_path, "select", 176, seed, 98, 100)
+        _write(tmp_path, "bc", None, seed, kb, 100)
+    _write(tmp_path, "select", 16, 1, 100, 100)  # seed 1 only: the pooled test falls back to 64
+    _write(tmp_path, "cemimagedata", 176, 1, 0, 100)
+    _write(tmp_path, "bc", 64, 1, 50, 100)  # bc with a budget, and select without one, are not run names: ignored
+    _write(tmp_path, "select", None, 3, 1, 100)
+    runs = rt.load(tmp_path)
+    assert ("bc", 64, 1) not in runs and not any(s == 3 for _, _, s in runs)
+    lines = rt.table(runs).splitlines()
+    b3 = next(ln for ln in lines if ln.startswith("| bc | 1 | 1 |"))
+    assert f"| {stats.fisher_exact([[83, 17], [100, 0]]).pvalue:.2g} (select at 16) |" in b3
+    pooled = next(ln for ln in lines if ln.startswith("| **bc** | 1 | pooled 1,2 | **163/200** |"))
+    assert pooled.endswith(f"| {stats.fisher_exact([[163, 37], [199, 1]]).pvalue:.2g} (select at 64) |")
+    b1 = next(ln for ln in lines if ln.startswith("| cemimagedata | 176 | 1 | 0/100 |"))
+    assert b1.endswith(f"| {stats.fisher_exact([[0, 100], [98, 2]]).pvalue:.2g} |")
