@@ -32,7 +32,7 @@ def test_bad_input_is_rejected(argv, needle, capsys):
 
 
 def test_missing_checkpoints_is_a_clear_error(tmp_path, capsys):
-    assert plan.main(["--env", "drawer", "--checkpoints", str(tmp_path)]) == 2
+    assert plan.main(["--env", "drawer", "--checkpoints", str(tmp_path), "--log", str(tmp_path / "ep.mcap")]) == 2
     err = capsys.readouterr().err
     assert "no checkpoints for env 'drawer'" in err and str(tmp_path) in err
 
@@ -85,6 +85,8 @@ def test_corrupt_checkpoint_is_a_clear_error(tiny_run, tmp_path, capsys):
     shutil.copytree(ckpt, root / "drawer")
     step = (root / "drawer" / "value" / "latest").read_text().strip()
     (root / "drawer" / "value" / step / "params.safetensors").write_bytes(b"truncated")
-    assert plan.main(["--env", "drawer", "--checkpoints", str(root), "--K", "4"]) == 2
+    # --log under tmp_path: the default, runs/ in the working directory, may hold a log of an earlier demo there
+    assert plan.main(["--env", "drawer", "--checkpoints", str(root), "--K", "4",
+                      "--log", str(tmp_path / "ep.mcap")]) == 2
     err = capsys.readouterr().err
     assert "checkpoint problem" in err and "params.safetensors" in err and "Traceback" not in err
