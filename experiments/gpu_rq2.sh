@@ -9,9 +9,12 @@
 #   CEM_SCALES CEM variants, comma-separated (default vjepa2,data): "vjepa2" runs as cem_<budget>, "data" (CEM at the
 #              training data's action std and bounds, --cem-scale data) as cemdata_<budget>
 #   B1         1: also run baseline B1, V-JEPA 2-AC's image-goal CEM (--planners cem-image, goal images from the scripted
-#              expert), as cemimage_<budget> with CEM's population and iterations (default 0)
+#              expert), as cemimage_<budget> with CEM's population and iterations, and as cemimagedata_<budget> where
+#              CEM_SCALES has "data" (default 0)
 #   B2         1: also run baseline B2, language aligned to the latent then B1's CEM (--planners cem-lang; needs
-#              checkpoints/drawer/align, make train-align), as cemlang_<budget> (default 0)
+#              checkpoints/drawer/align, make train-align), as cemlang_<budget> / cemlangdata_<budget> (default 0)
+#   SELIMG     1: also run select ranked by B1's image energy (--objective image, the expert's goal images) with
+#              K = budget, as selectimage_<budget>: B1's objective with the flow prior's candidates (default 0)
 #   B3         1: also run baseline B3, the language-conditioned flow policy (--planners bc; needs
 #              checkpoints/drawer/policy, make train-policy), once, as bc (it ranks no candidates) (default 0)
 #   SKIP       run names to leave out, space-separated (e.g. "select_176 cem_176", which session 40 ran)
@@ -20,7 +23,7 @@
 # 704 is guided K = 64 (experiments/gpu_guided_sweep.sh). JSONs: $OUT/rq2_drawer_<planner>_<budget>_seed<SEED>.json,
 # saved after every batch; all output goes to one log, $OUT/rq2_drawer_seed<SEED>.log (a call returns 8 files).
 BUDGETS=${BUDGETS:-64,176,704}; SEED=${SEED:-1}; EPISODES=${EPISODES:-100}; LIMIT_S=${LIMIT_S:-110}
-CEM_SCALES=${CEM_SCALES:-vjepa2,data}; SKIP=${SKIP:-}; B1=${B1:-0}; B2=${B2:-0}; B3=${B3:-0}
+CEM_SCALES=${CEM_SCALES:-vjepa2,data}; SKIP=${SKIP:-}; B1=${B1:-0}; B2=${B2:-0}; B3=${B3:-0}; SELIMG=${SELIMG:-0}
 . experiments/gpu_lib.sh
 declare -A CEM=([64]="16 4" [176]="16 11" [704]="64 11")  # budget -> CEM population K, iterations
 LOG="$OUT/rq2_drawer_seed$SEED.log"
@@ -36,10 +39,11 @@ for b in ${BUDGETS//,/ }; do
   read -r ck ci <<< "${CEM[$b]}"
   run "select_$b" --planners select --K "$b"
   for sc in ${CEM_SCALES//,/ }; do
-    case $sc in vjepa2) n=cem;; data) n=cemdata;; *) echo "[$TAG] unknown CEM scale $sc; known: vjepa2, data"; exit 2;; esac
-    run "${n}_$b" --planners cem --K "$ck" --cem-iterations "$ci" --cem-scale "$sc"
+    case $sc in vjepa2) x=;; data) x=data;; *) echo "[$TAG] unknown CEM scale $sc; known: vjepa2, data"; exit 2;; esac
+    run "cem${x}_$b" --planners cem --K "$ck" --cem-iterations "$ci" --cem-scale "$sc"
+    [ "$B1" = 1 ] && run "cemimage${x}_$b" --planners cem-image --K "$ck" --cem-iterations "$ci" --cem-scale "$sc"
+    [ "$B2" = 1 ] && run "cemlang${x}_$b" --planners cem-lang --K "$ck" --cem-iterations "$ci" --cem-scale "$sc"
   done
-  [ "$B1" = 1 ] && run "cemimage_$b" --planners cem-image --K "$ck" --cem-iterations "$ci"
-  [ "$B2" = 1 ] && run "cemlang_$b" --planners cem-lang --K "$ck" --cem-iterations "$ci"
+  [ "$SELIMG" = 1 ] && run "selectimage_$b" --planners select --K "$b" --objective image
 done
 [ "$B3" = 1 ] && run bc --planners bc
