@@ -122,7 +122,8 @@ def main(argv=None) -> int:
                          "the imagined final latent to the scripted expert's goal frame (cem-image and cem-lang always "
                          "use it). Select with 'image' ranks flow-prior candidates by B1's objective")
     ap.add_argument("--disagreement-penalty", type=float, default=0.0,
-                    help="select and guided: score minus this times the value ensemble's disagreement")
+                    help="select, guided and cem: score minus this times the value ensemble's disagreement (for "
+                         "cem an exploitation guard on every sample)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-replans", type=int, default=None,
                     help="diagnostics: stop every episode after this many re-plans (success then counts only what "
@@ -151,7 +152,7 @@ def main(argv=None) -> int:
                               "language_split": args.language_split, "ckpt": args.ckpt, "results": results})
 
     for planner in [p for p in args.planners.split(",") if p]:
-        kw = {"disagreement_penalty": args.disagreement_penalty} if planner in ("select", "guided") else {}
+        kw = {"disagreement_penalty": args.disagreement_penalty} if planner in ("select", "guided", "cem") else {}
         if planner in ("cem",) + mpc.IMAGE_GOAL_PLANNERS:
             kw.update(iterations=args.cem_iterations, cem_scale=args.cem_scale)
         if planner == "guided":

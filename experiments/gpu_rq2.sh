@@ -13,6 +13,9 @@
 #              CEM_SCALES has "data" (default 0)
 #   B2         1: also run baseline B2, language aligned to the latent then B1's CEM (--planners cem-lang; needs
 #              checkpoints/drawer/align, make train-align), as cemlang_<budget> / cemlangdata_<budget> (default 0)
+#   CEM_GUARD  a penalty > 0: also run CEM on the value with the exploitation guard --disagreement-penalty CEM_GUARD
+#              (every sample's score minus it times the value ensemble's disagreement), at each of CEM_SCALES, as
+#              cemguard_<budget> / cemguarddata_<budget> (default: not run)
 #   SELIMG     1: also run select ranked by B1's image energy (--objective image, the expert's goal images) with
 #              K = budget, as selectimage_<budget>: B1's objective with the flow prior's candidates (default 0)
 #   B3         1: also run baseline B3, the language-conditioned flow policy (--planners bc; needs
@@ -24,6 +27,7 @@
 # saved after every batch; all output goes to one log, $OUT/rq2_drawer_seed<SEED>.log (a call returns 8 files).
 BUDGETS=${BUDGETS:-64,176,704}; SEED=${SEED:-1}; EPISODES=${EPISODES:-100}; LIMIT_S=${LIMIT_S:-110}
 CEM_SCALES=${CEM_SCALES:-vjepa2,data}; SKIP=${SKIP:-}; B1=${B1:-0}; B2=${B2:-0}; B3=${B3:-0}; SELIMG=${SELIMG:-0}
+CEM_GUARD=${CEM_GUARD:-}
 . experiments/gpu_lib.sh
 declare -A CEM=([64]="16 4" [176]="16 11" [704]="64 11")  # budget -> CEM population K, iterations
 LOG="$OUT/rq2_drawer_seed$SEED.log"
@@ -41,6 +45,8 @@ for b in ${BUDGETS//,/ }; do
   for sc in ${CEM_SCALES//,/ }; do
     case $sc in vjepa2) x=;; data) x=data;; *) echo "[$TAG] unknown CEM scale $sc; known: vjepa2, data"; exit 2;; esac
     run "cem${x}_$b" --planners cem --K "$ck" --cem-iterations "$ci" --cem-scale "$sc"
+    [ -n "$CEM_GUARD" ] && run "cemguard${x}_$b" --planners cem --K "$ck" --cem-iterations "$ci" --cem-scale "$sc" \
+      --disagreement-penalty "$CEM_GUARD"
     [ "$B1" = 1 ] && run "cemimage${x}_$b" --planners cem-image --K "$ck" --cem-iterations "$ci" --cem-scale "$sc"
     [ "$B2" = 1 ] && run "cemlang${x}_$b" --planners cem-lang --K "$ck" --cem-iterations "$ci" --cem-scale "$sc"
   done

@@ -2,17 +2,19 @@
 
     python -m experiments.rq2_table experiments/results/rq2_equal_compute_drawer_gpu
 
-Reads <dir>/rq2_<env>_<run>_<budget>_seed<S>.json (experiments.closed_loop output, one planner each; run is select,
-cem, cemdata, cemimage (baseline B1), cemlang (B2), cemimagedata / cemlangdata (B1 / B2 with --cem-scale data), or selectimage (select with --objective
-image: flow-prior candidates ranked by B1's image energy)) and
-<dir>/rq2_<env>_bc_seed<S>.json (baseline B3, which ranks no candidates: its budget is its one scoring rollout) and
-prints one row per run, budget and seed, then a pooled row per run and budget over its complete seeds. Each row has the successes with the 95% Wilson interval, mean episode steps, ms per MPC iteration with the
-device that ran it, and what the chosen chunks were (``chosen_plans``: the value's mean predicted success of the chosen
-chunk, the mean |xyz| and |gripper| of the executed actions; blank for results written before it existed). Against
-select at the same budget and seeds (for B3, select at the smallest budget run on those seeds, named in the cell) it
-gives Fisher's exact test (two-sided; the seed fixes the scenes and
-instructions, but the JSONs hold no per-episode outcomes, so the test is the unpaired one). Cut runs (``complete``
-false) are marked and left out of the pooled rows and tests.
+Reads <dir>/rq2_<env>_<run>_<budget>_seed<S>.json (experiments.closed_loop output, one planner each) and
+<dir>/rq2_<env>_bc_seed<S>.json (baseline B3, which ranks no candidates: its budget is its one scoring rollout). The
+runs: select; cem and cemdata (CEM on the value, V-JEPA 2-AC's or the data's action scale); cemguard / cemguarddata
+(the same with --disagreement-penalty, the exploitation guard); cemimage (baseline B1) and cemlang (B2), with
+cemimagedata / cemlangdata at the data's scale; selectimage (select with --objective image: flow-prior candidates
+ranked by B1's image energy); bc (B3). It prints one row per run, budget and seed, then a pooled row per run and
+budget over its complete seeds. Each row has the successes with the 95% Wilson interval, mean episode steps, ms per
+MPC iteration with the device that ran it, and what the chosen chunks were (``chosen_plans``: the value's mean
+predicted success of the chosen chunk, the mean |xyz| and |gripper| of the executed actions; blank for results
+written before it existed). Against select at the same budget and seeds (for B3, select at the smallest budget run on
+those seeds, named in the cell) it gives Fisher's exact test (two-sided; the seed fixes the scenes and instructions,
+but the JSONs hold no per-episode outcomes, so the test is the unpaired one). Cut runs (``complete`` false) are
+marked and left out of the pooled rows and tests.
 """
 from __future__ import annotations
 
@@ -26,12 +28,13 @@ from scipy import stats
 from experiments.common import closed_loop_results
 from jvf.evaluate import wilson
 
-NAME = re.compile(r"^rq2_(?P<env>[a-z]+)_(?P<run>selectimage|select|cemimagedata|cemlangdata|cemdata|cemimage|cemlang|cem|bc)"
+NAME = re.compile(r"^rq2_(?P<env>[a-z]+)_(?P<run>selectimage|select|cemimagedata|cemlangdata|cemguarddata|cemguard|cemdata|cemimage|cemlang|cem|bc)"
                   r"(?:_(?P<budget>\d+))?_seed(?P<seed>\d+)\.json$")
 # run -> the JSON's planner
 PLANNER = {"select": "select", "cem": "cem", "cemdata": "cem", "cemimage": "cem-image", "cemlang": "cem-lang",
-           "cemimagedata": "cem-image", "cemlangdata": "cem-lang", "bc": "bc", "selectimage": "select"}
-ORDER = ("select", "cem", "cemdata", "cemimage", "cemimagedata", "cemlang", "cemlangdata", "selectimage", "bc")
+           "cemimagedata": "cem-image", "cemlangdata": "cem-lang", "bc": "bc", "selectimage": "select",
+           "cemguard": "cem", "cemguarddata": "cem"}
+ORDER = ("select", "cem", "cemdata", "cemguard", "cemguarddata", "cemimage", "cemimagedata", "cemlang", "cemlangdata", "selectimage", "bc")
 NO_BUDGET = ("bc",)  # runs named without a budget: B3 draws one chunk and scores it with one rollout
 
 

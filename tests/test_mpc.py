@@ -209,6 +209,11 @@ def test_planner_config_cem_scale():
         mpc.planner_config("cem", 10, cem_scale="data")
     with pytest.raises(mpc.AgentError, match="unknown cem_scale 'wide'; choose one of vjepa2, data"):
         mpc.planner_config("cem", 10, cem_scale="wide")
+    assert v.disagreement_penalty == 0.0  # V-JEPA 2-AC's CEM has no guard; the option reaches the data-scaled one too
+    assert mpc.planner_config("cem", 10, disagreement_penalty=0.5, cem_scale="data",
+                              action_stats=stats).disagreement_penalty == 0.5
+    with pytest.raises(ValueError, match="needs a value objective"):
+        mpc.planner_config("cem-image", 10, disagreement_penalty=0.5)
 
 
 def test_planner_config_passes_the_guided_options_through():

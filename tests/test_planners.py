@@ -418,3 +418,30 @@ def test_real_jvf_models_shapes():
     cc = P.CEMConfig(K=8, iterations=2, elites=2, objective="trajectory", H=Hr)
     chunk, st, info = cem.plan(cc, models, cem.init_state(cc), obs, c, KEY)
     assert chunk.shape == (Hr, 7) and st["mean"].shape == (Hr, 7) and np.isfinite(float(info["chosen_score"]))
+
+
+def test_cem_disagreement_penalty_guards_against_an_overrated_region():
+    """Oracle: the toy value has a false bump at TRAP, worth more than reaching TARGET, where the stand-in ensemble
+    disagrees. Plain CEM converges on the bump; with the penalty (score - lam * disagreement, the score select ranks
+    by) it reaches the target. The penalty is refused with the image objective, which has no value."""
+    trap = jnp.array([[0.1, 0.4]], jnp.float32)  # true score there -1.36; with the bump +1.64, above TARGET's 0
+
+    def bump(z):
+        return jnp.exp(-jnp.sum((z - trap) ** 2) / 0.1)
+
+    def overrated(p, z, goal):  # true score -||z - goal||^2 plus a false bump of height 3 at the trap
+        return toy_terminal(p, z, goal) + 3.0 * bump(z)
+
+    def spread(p, z, goal):  # the ensemble disagrees where the value is wrong
+        return 4.0 * bump(z)
+
+    models = P.Models(PARAMS, toy_rollout, overrated, None, toy_propose, toy_guided_propose, spread)
+    for lam, near in ((0.0, trap), (1.0, TARGET)):
+        cfg = dataclasses.replace(CEM_T, disagreement_penalty=lam)
+        chunk, _, _ = cem.plan(cfg, models, cem.init_state(cfg), OBS, TARGET, KEY)
+        d = float(jnp.linalg.norm(z_final(chunk) - near))
+        assert d < 0.1, (lam, d, z_final(chunk))
+    with pytest.raises(ValueError, match="needs a value objective"):
+        dataclasses.replace(CEM_I, disagreement_penalty=1.0)
+    with pytest.raises(ValueError, match="disagreement_penalty must be >= 0"):
+        dataclasses.replace(CEM_T, disagreement_penalty=-1.0)

@@ -68,10 +68,18 @@ class CEMConfig:
     objective: str = "image"
     H: int = 8
     action_high: tuple = common.ACTION_HIGH  # per-dim bounds; xyz_clip overrides the first three
+    # An exploitation guard: every sample's score minus this times the value ensemble's disagreement at its imagined
+    # end state (common.score_fn, as select ranks). 0: V-JEPA 2-AC's CEM. Not with the image objective (no value).
+    disagreement_penalty: float = 0.0
 
     def __post_init__(self):
         if self.objective not in common.OBJECTIVES:
             raise ValueError(f"objective must be one of {common.OBJECTIVES}, got {self.objective!r}")
+        if not self.disagreement_penalty >= 0:
+            raise ValueError(f"disagreement_penalty must be >= 0, got {self.disagreement_penalty}")
+        if self.disagreement_penalty > 0 and self.objective == "image":
+            raise ValueError("disagreement_penalty needs a value objective ('terminal' or 'trajectory'); the image "
+                             "objective has no value ensemble")
         if not 1 <= self.elites <= self.K:
             raise ValueError(f"need 1 <= elites <= K, got elites={self.elites}, K={self.K}")
         if self.iterations < 1 or self.H < 1:
@@ -128,7 +136,7 @@ def plan(cfg: CEMConfig, models: common.Models, planner_state: dict, obs: dict, 
         raise ValueError(f"planner_state['mean'] must be {(cfg.H, common.ACTION_DIM)}, "
                          f"got {planner_state['mean'].shape}")
     z, s = obs["z"], obs["s"]
-    f = common.objective_fn(models, cfg.objective, goal)  # z_hat [H, N, D] -> []
+    f = common.score_fn(models, cfg.objective, goal, cfg.disagreement_penalty)  # z_hat [H, N, D] -> []
     mean0 = _clip(cfg, planner_state["mean"].astype(jnp.float32))
     std0 = jnp.broadcast_to(jnp.asarray(cfg.init_std, jnp.float32), (cfg.H, common.ACTION_DIM))  # [H, 7]
     mm = jnp.asarray(cfg.momentum_mean, jnp.float32)  # [7]
