@@ -35,8 +35,11 @@ def rollouts_per_plan(cfg) -> int:
 
 
 def plan_summary(res: dict, execute: int) -> dict:
-    """What the chosen chunks were, from a Runner.run result, over the plans of episodes still running: the mean
-    chosen score (the value's success logit with the terminal objective) and its sigmoid, split by whether the
+    """What the chosen chunks were, from a Runner.run result, over the plans of episodes still running and not fallen
+    back (a finite chosen score): the mean of the chosen chunk's predicted value at its imagined end state
+    (``predicted_values[:, -1]``: the value's success logit; the image energy for an image-goal planner), which is
+    the planner's ranking score unless that adds a disagreement penalty or a log-probability, and its sigmoid, split
+    by whether the
     episode ended in success (a model that rates failing episodes' chunks as likely successes is being fooled), and
     the mean |xyz| and |gripper| command of the executed actions. Sums, so batches add up; summary_means turns them
     into means."""
@@ -45,7 +48,8 @@ def plan_summary(res: dict, execute: int) -> dict:
     ok = np.asarray(res["success"], bool)  # [E] final success
     for rec in res["records"]:
         live = ~np.asarray(rec["done_before"], bool)  # [E]
-        score = np.asarray(rec["chosen_score"], np.float64)  # [E]
+        live &= np.isfinite(np.asarray(rec["chosen_score"], np.float64))  # [E] a fallback chunk has score -inf
+        score = np.asarray(rec["predicted_values"], np.float64)[:, -1]  # [E] the value at the imagined end state
         live &= np.isfinite(score)
         prob = special.expit(score)  # [E] sigmoid
         out["plans"] += int(live.sum())

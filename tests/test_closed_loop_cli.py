@@ -34,8 +34,11 @@ def test_plan_summary_counts_live_plans_and_splits_by_outcome():
     def rec(done_before, score, ended):
         chunk = np.zeros((2, 10, 7), np.float32)
         chunk[:, :, :3], chunk[:, :, 6] = 0.02, -0.5  # |xyz| 0.02, |gripper| 0.5 in every action
-        return {"done_before": np.array(done_before), "chosen_score": np.array(score, np.float32), "chunk": chunk,
-                "ended_exec": np.array(ended)}
+        values = np.zeros((2, 10), np.float32)  # [E, H] predicted values along the chosen chunk; the last counts
+        values[:, -1] = score
+        # the ranking score is the value minus a (disagreement) penalty of 3: the summary reports the value
+        return {"done_before": np.array(done_before), "chosen_score": np.array(score, np.float32) - 3.0,
+                "predicted_values": values, "chunk": chunk, "ended_exec": np.array(ended)}
 
     # episode 0 succeeds after its first plan; episode 1 fails; the second plan's first action ends episode 1
     res = {"success": np.array([True, False]),
