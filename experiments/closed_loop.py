@@ -38,11 +38,10 @@ def plan_summary(res: dict, execute: int) -> dict:
     """What the chosen chunks were, from a Runner.run result, over the plans of episodes still running and not fallen
     back (a finite chosen score): the mean of the chosen chunk's predicted value at its imagined end state
     (``predicted_values[:, -1]``: the value's success logit; the image energy for an image-goal planner), which is
-    the planner's ranking score unless that adds a disagreement penalty or a log-probability, and its sigmoid, split
-    by whether the
-    episode ended in success (a model that rates failing episodes' chunks as likely successes is being fooled), and
-    the mean |xyz| and |gripper| command of the executed actions. Sums, so batches add up; summary_means turns them
-    into means."""
+    the planner's ranking score unless that subtracts a disagreement penalty or is the trajectory objective's sum,
+    and its sigmoid, split by whether the episode ended in success (a model that rates failing episodes' chunks as
+    likely successes is being fooled), and the mean |xyz| and |gripper| command of the executed actions. Sums, so
+    batches add up; summary_means turns them into means."""
     out = {"plans": 0, "logit_sum": 0.0, "prob_sum": 0.0, "prob_sum_success": 0.0, "plans_success": 0,
            "prob_sum_failure": 0.0, "plans_failure": 0, "xyz_abs_sum": 0.0, "gripper_abs_sum": 0.0, "actions": 0}
     ok = np.asarray(res["success"], bool)  # [E] final success
