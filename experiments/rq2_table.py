@@ -28,13 +28,13 @@ from scipy import stats
 from experiments.common import closed_loop_results
 from jvf.evaluate import wilson
 
-NAME = re.compile(r"^rq2_(?P<env>[a-z]+)_(?P<run>selectimage|select|cemimagedata|cemlangdata|cemguarddata|cemguard|cemdata|cemimage|cemlang|cem|bc)"
-                  r"(?:_(?P<budget>\d+))?_seed(?P<seed>\d+)\.json$")
-# run -> the JSON's planner
-PLANNER = {"select": "select", "cem": "cem", "cemdata": "cem", "cemimage": "cem-image", "cemlang": "cem-lang",
-           "cemimagedata": "cem-image", "cemlangdata": "cem-lang", "bc": "bc", "selectimage": "select",
-           "cemguard": "cem", "cemguarddata": "cem"}
-ORDER = ("select", "cem", "cemdata", "cemguard", "cemguarddata", "cemimage", "cemimagedata", "cemlang", "cemlangdata", "selectimage", "bc")
+# run -> the JSON's planner, in the table's row order
+PLANNER = {"select": "select", "cem": "cem", "cemdata": "cem", "cemguard": "cem", "cemguarddata": "cem",
+           "cemimage": "cem-image", "cemimagedata": "cem-image", "cemlang": "cem-lang", "cemlangdata": "cem-lang",
+           "selectimage": "select", "bc": "bc"}
+ORDER = tuple(PLANNER)
+_RUNS = "|".join(sorted(PLANNER, key=len, reverse=True))  # longest first, so "cemdata" is not read as "cem"
+NAME = re.compile(rf"^rq2_(?P<env>[a-z]+)_(?P<run>{_RUNS})(?:_(?P<budget>\d+))?_seed(?P<seed>\d+)\.json$")
 NO_BUDGET = ("bc",)  # runs named without a budget: B3 draws one chunk and scores it with one rollout
 
 

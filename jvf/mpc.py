@@ -106,9 +106,10 @@ def planner_config(planner: str, H: int, *, K: int = 64, iterations: int = 10, g
     """The default config of each planner at horizon H (CEM: V-JEPA 2-AC's scheme with the value objective).
     Guided only: candidate_batch (candidates guided at once, a memory bound), guide_schedule (jvf.flow.AlphaSchedule
     kind with scale ``guidance``), guide_dims, at_clean_estimate, guide_score (None: GUIDE_SCORE with the terminal
-    objective, "logit" with the others), trust_radius; see GuidedConfig. disagreement_penalty: select,
-    guided (both guidance and selection) and cem (every sample's score; not with cem-image / cem-lang). CEM only: cem_scale "vjepa2" (V-JEPA 2-AC's std and bounds) or "data"
-    (``cem.data_scaled`` with action_stats = (mean [7], std [7]) of the training actions)."""
+    objective, "logit" with the others), trust_radius; see GuidedConfig. disagreement_penalty: select, guided
+    (both guidance and selection) and cem (every sample's score; not with cem-image / cem-lang). CEM only: cem_scale
+    "vjepa2" (V-JEPA 2-AC's std and bounds) or "data" (``cem.data_scaled`` with action_stats = (mean [7], std [7])
+    of the training actions)."""
     if planner == "select":
         return planners.SelectConfig(K=K, H=H, objective=objective, disagreement_penalty=disagreement_penalty)
     if planner == "guided":
