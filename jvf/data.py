@@ -151,6 +151,13 @@ class DataError(ValueError):
 # ----------------------------------------------------------------------------------------------------------------
 
 
+def splits() -> tuple[str, ...]:
+    """The split names a dataset may have: the scene splits of envs.splits, then the held-out paraphrases."""
+    import envs
+
+    return (*envs.SCENE_SPLITS, "heldout_paraphrase")
+
+
 @dataclasses.dataclass(frozen=True)
 class GenerateConfig:
     """What determines a dataset's content. Two runs with equal configs write bit-identical shards."""
@@ -172,9 +179,8 @@ class GenerateConfig:
 
         if self.env not in envs.ENV_NAMES:
             raise DataError(f"env={self.env!r} is unknown; known envs: {', '.join(envs.ENV_NAMES)}")
-        known_splits = (*envs.SCENE_SPLITS, "heldout_paraphrase")
-        if self.split not in known_splits:
-            raise DataError(f"split={self.split!r} is unknown; known splits: {', '.join(known_splits)}")
+        if self.split not in splits():
+            raise DataError(f"split={self.split!r} is unknown; known splits: {', '.join(splits())}")
         if self.source not in SOURCES:
             raise DataError(f"source={self.source!r} is unknown; choose one of {', '.join(SOURCES)}")
         if self.expert_noise not in NOISE:

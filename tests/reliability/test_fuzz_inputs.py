@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import envs
@@ -58,13 +58,17 @@ def test_long_and_mixed_script_instructions_embed_to_unit_vectors():
 
 @FAST
 @given(name=st.text(max_size=12))
+@example(name="train")  # a split, not an env: found by CI's run of stop 43
+@example(name="drawer")  # an env, not a split
+@example(name="select")  # a planner
 def test_unknown_names_are_clear_errors(name, capsys):
-    if name in envs.ENV_NAMES:
-        return
-    with pytest.raises(envs.EnvError, match="known envs"):
-        envs.make(name)
-    with pytest.raises(data.DataError, match="known splits"):
-        data.GenerateConfig(env="drawer", split=name or "?")
+    # each registry is checked only against names it does not hold ("train" is a split, "drawer" an env)
+    if name not in envs.ENV_NAMES:
+        with pytest.raises(envs.EnvError, match="known envs"):
+            envs.make(name)
+    if name not in data.splits():
+        with pytest.raises(data.DataError, match="known splits"):
+            data.GenerateConfig(env="drawer", split=name)
     if name not in plan.PLANNERS and not name.startswith("-"):
         assert plan.main(["--planner", name]) == 2
         assert "known planners" in capsys.readouterr().err
