@@ -11,6 +11,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
+from hypothesis import settings  # noqa: E402
+
+# Property tests draw the same examples on every run, so a CI run that fails can be rerun and fails again; the
+# "explore" profile (HYPOTHESIS_PROFILE=explore) draws fresh random examples on each run, to look for new failures.
+settings.register_profile("jvf", derandomize=True, database=None, print_blob=True)
+settings.register_profile("explore", derandomize=False, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "jvf"))
 
 _CACHE = os.environ.get("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/jvf/jax"))
 jax.config.update("jax_compilation_cache_dir", _CACHE)
