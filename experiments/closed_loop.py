@@ -152,7 +152,8 @@ def main(argv=None) -> int:
 
     def save():  # after every batch, so a run cut short by a time limit keeps every finished batch
         write_json(args.out, {"provenance": prov, "env": args.env, "split": args.split,
-                              "language_split": args.language_split, "ckpt": args.ckpt, "results": results})
+                              "language_split": args.language_split, "seed": args.seed, "ckpt": args.ckpt,
+                              "results": results})
 
     for planner in [p for p in args.planners.split(",") if p]:
         kw = {"disagreement_penalty": args.disagreement_penalty} if planner in ("select", "guided", "cem") else {}
