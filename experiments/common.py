@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
+import sys
+from pathlib import Path
 
 from jvf.logs import provenance  # noqa: F401  (re-exported: experiments import it from here)
 
@@ -37,6 +40,20 @@ def closed_loop_results(folder, pattern: str, name_re, planner_of) -> list:
             raise ValueError(f"{path}: not a closed_loop result of planner {planner!r} ({e})") from None
         out.append((m, doc, res))
     return out
+
+
+def folder_table_main(argv, prog: str, doc: str, load, table) -> int:
+    """The CLI of a table script: ``prog FOLDER`` prints ``table(load(Path(FOLDER)))``; a ValueError from either
+    (no result files, a file that is not one) is printed as an error. -> the exit code (0, or 2)."""
+    ap = argparse.ArgumentParser(prog=prog, description=doc.split("\n")[0])
+    ap.add_argument("folder")
+    folder = Path(ap.parse_args(argv).folder)
+    try:
+        print(table(load(folder)))
+        return 0
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
 
 
 def write_json(path: str, payload: dict) -> None:

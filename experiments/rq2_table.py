@@ -18,14 +18,13 @@ marked and left out of the pooled rows and tests.
 """
 from __future__ import annotations
 
-import argparse
 import re
 import sys
 from pathlib import Path
 
 from scipy import stats
 
-from experiments.common import closed_loop_results
+from experiments.common import closed_loop_results, folder_table_main
 from jvf.evaluate import wilson
 
 # run -> the JSON's planner, in the table's row order
@@ -120,15 +119,7 @@ def table(runs: dict) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.rq2_table", description=__doc__.split("\n")[0])
-    ap.add_argument("folder")
-    folder = Path(ap.parse_args(argv).folder)
-    try:
-        print(table(load(folder)))
-        return 0
-    except ValueError as e:  # no run files, or a file that is not a closed_loop result
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return folder_table_main(argv, "python -m experiments.rq2_table", __doc__, load, table)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,6 @@ planner, K, split and seed: the successes with the 95% Wilson interval, mean epi
 """
 from __future__ import annotations
 
-import argparse
 import json
 import re
 import sys
@@ -20,6 +19,7 @@ from pathlib import Path
 from scipy import stats
 
 from envs.splits import SCENE_SPLITS
+from experiments.common import folder_table_main
 from jvf.evaluate import wilson
 
 _SEED = re.compile(r"--seed[ =](\d+)")
@@ -80,15 +80,7 @@ def table(runs: dict) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.split_table", description=__doc__.split("\n")[0])
-    ap.add_argument("folder")
-    folder = Path(ap.parse_args(argv).folder)
-    try:
-        print(table(load(folder)))
-        return 0
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return folder_table_main(argv, "python -m experiments.split_table", __doc__, load, table)
 
 
 if __name__ == "__main__":
