@@ -42,7 +42,7 @@ run() { local name=$1 t0=$SECONDS rc; shift
     --batch "$BATCH" --seed "$SEED" --text-table .jvf_text/minilm_table.npz \
     --out "$OUT/rq2_${ENV}_${name}_seed$SEED.json" \
     "$@" >> "$LOG" 2>&1; rc=$?
-  echo "[$TAG] $name rc=$rc $((SECONDS - t0))s"; grep "^\[jvf\] [a-z]*: [0-9]*/" "$LOG" | tail -1; }
+  echo "[$TAG] $name rc=$rc $((SECONDS - t0))s"; grep "^\[jvf\] [a-z-]*: [0-9]*/" "$LOG" | tail -1; }
 for b in ${BUDGETS//,/ }; do
   [ -n "${CEM[$b]+set}" ] || { echo "[$TAG] unknown budget $b; known: ${!CEM[*]}"; exit 2; }
   read -r ck ci <<< "${CEM[$b]}"
