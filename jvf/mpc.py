@@ -330,6 +330,20 @@ class Runner:
         """The reset key of each episode: jax.random.split(key, E) (typed keys)."""
         return jax.random.split(key, episodes)
 
+    @staticmethod
+    def sample_texts(info: dict, key: Array, language_split: str) -> list[str]:
+        """The instruction text of each episode: its spec and colours (host ``states.info``), a phrasing of
+        ``language_split`` drawn with ``key`` (``run`` passes the second of its three keys)."""
+        from envs import language as env_lang
+        from envs.tasks import TASK_NAMES
+
+        specs = np.asarray(info["spec"])
+        bcol, wcol = np.asarray(info["scene"]["block_color"]), np.asarray(info["scene"]["bowl_color"])
+        rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).astype(np.uint32).tolist())
+        return [instruction_text(specs[e], bcol[e], wcol[e],
+                                 env_lang.sample_phrasing(rng, TASK_NAMES[int(specs[e][0])], language_split),
+                                 language_split) for e in range(len(specs))]
+
     def run(self, key: Array, episodes: int, *, language_split: str = "heldout_paraphrase", texts=None,
             text_embed=None, max_replans: int | None = None, on_step=None, specs=None) -> dict:
         """Run ``episodes`` episodes to the end. -> dict with per-episode success and per-iteration records.
@@ -352,13 +366,7 @@ class Runner:
         specs = np.asarray(info["spec"])
         bcol, wcol = np.asarray(info["scene"]["block_color"]), np.asarray(info["scene"]["bowl_color"])
         if texts is None:
-            from envs import language as env_lang
-            from envs.tasks import TASK_NAMES
-
-            rng = np.random.default_rng(np.asarray(jax.random.key_data(k_text)).astype(np.uint32).tolist())
-            texts = [instruction_text(specs[e], bcol[e], wcol[e],
-                                      env_lang.sample_phrasing(rng, TASK_NAMES[int(specs[e][0])], language_split),
-                                      language_split) for e in range(episodes)]
+            texts = self.sample_texts(info, k_text, language_split)
         texts = [language.validate_instruction(t) for t in texts]
         if len(texts) != episodes:
             raise AgentError(f"{len(texts)} instruction texts for {episodes} episodes")
