@@ -20,12 +20,14 @@ import sys
 import numpy as np
 
 from experiments.common import provenance, write_json
+from jvf.evaluate import auc
 
 
 def _auc(pos: np.ndarray, neg: np.ndarray) -> float | None:
+    """jvf.evaluate.auc of positives [P] against negatives [M]; None (JSON null) when either side is empty."""
     if len(pos) == 0 or len(neg) == 0:
         return None
-    return float(np.mean((pos[:, None] > neg[None, :]) + 0.5 * (pos[:, None] == neg[None, :])))
+    return auc(np.concatenate([pos, neg]), np.arange(len(pos) + len(neg)) < len(pos))
 
 
 def measure(ckpt: str, env_name: str, splits: list[str], episodes: int, seed: int, language_split: str,
