@@ -14,7 +14,8 @@ predicted success of the chosen chunk, the mean |xyz| and |gripper| of the execu
 written before it existed). Against select at the same budget and seeds (for B3, select at the smallest budget run on
 those seeds, named in the cell) it gives Fisher's exact test (two-sided; the seed fixes the scenes and instructions,
 but the JSONs hold no per-episode outcomes, so the test is the unpaired one). Cut runs (``complete`` false) are
-marked and left out of the pooled rows and tests.
+marked and left out of the pooled rows and tests. A folder with several envs' runs gets one table per env, each under
+its name: runs and tests never mix envs.
 """
 from __future__ import annotations
 
@@ -42,8 +43,9 @@ def _name_ok(m) -> bool:
 
 
 def load(folder: Path) -> dict:
-    """-> {(run, budget, seed): (result dict, device)}; raises ValueError on a file that is not one."""
-    runs = {(m["run"], int(m["budget"] or 1), int(m["seed"])): (res, doc.get("provenance", {}).get("device", "?"))
+    """-> {(env, run, budget, seed): (result dict, device)}; raises ValueError on a file that is not one."""
+    runs = {(m["env"], m["run"], int(m["budget"] or 1), int(m["seed"])):
+            (res, doc.get("provenance", {}).get("device", "?"))
             for m, doc, res in closed_loop_results(folder, "rq2_*_seed*.json", NAME, lambda m: PLANNER[m["run"]])
             if _name_ok(m)}
     if not runs:
@@ -67,6 +69,15 @@ def _plans(res: dict) -> str:
 
 
 def table(runs: dict) -> str:
+    """One env's table, or with several envs in ``runs`` one per env, each under a bold heading of its name."""
+    envs = sorted({e for e, *_ in runs})
+    parts = [(f"**{env}**\n\n" if len(envs) > 1 else "") +
+             _env_table({k[1:]: v for k, v in runs.items() if k[0] == env}) for env in envs]
+    return "\n\n".join(parts)
+
+
+def _env_table(runs: dict) -> str:
+    """{(run, budget, seed): (result, device)} of one env -> its markdown table."""
     lines = ["| run | rollouts per plan | seed | successes | 95% Wilson | mean steps | ms per MPC iteration (device) | "
              "chosen chunk's predicted success | executed mean abs xyz / gripper | vs select (Fisher p) |",
              "|---|---|---|---|---|---|---|---|---|---|"]

@@ -13,12 +13,12 @@ PLANS = {"plans": 30, "chosen_success_prob_mean": 0.9, "executed_abs_xyz_mean": 
          "executed_abs_gripper_mean": 0.25}
 
 
-def _write(folder, run, budget, seed, k, n, *, complete=True, plans=None):
+def _write(folder, run, budget, seed, k, n, *, complete=True, plans=None, env="drawer"):
     res = {"successes": k, "episodes": n, "mean_steps": 30.0, "complete": complete, "iteration_ms_mean": 100.0}
     if plans is not None:
         res["chosen_plans"] = plans
     doc = {"provenance": {"device": "NVIDIA H200"}, "results": {rt.PLANNER[run]: res}}
-    name = f"rq2_drawer_{run}_seed{seed}.json" if budget is None else f"rq2_drawer_{run}_{budget}_seed{seed}.json"
+    name = f"rq2_{env}_{run}_seed{seed}.json" if budget is None else f"rq2_{env}_{run}_{budget}_seed{seed}.json"
     (folder / name).write_text(json.dumps(doc))
 
 
@@ -68,7 +68,7 @@ def test_b3_is_tested_against_the_smallest_select_budget(tmp_path):
     _write(tmp_path, "bc", 64, 1, 50, 100)  # bc with a budget, and select without one, are not run names: ignored
     _write(tmp_path, "select", None, 3, 1, 100)
     runs = rt.load(tmp_path)
-    assert ("bc", 64, 1) not in runs and not any(s == 3 for _, _, s in runs)
+    assert ("drawer", "bc", 64, 1) not in runs and not any(s == 3 for *_, s in runs)
     lines = rt.table(runs).splitlines()
     b3 = next(ln for ln in lines if ln.startswith("| bc | 1 | 1 |"))
     assert f"| {stats.fisher_exact([[83, 17], [100, 0]]).pvalue:.2g} (select at 16) |" in b3
@@ -76,3 +76,19 @@ def test_b3_is_tested_against_the_smallest_select_budget(tmp_path):
     assert pooled.endswith(f"| {stats.fisher_exact([[163, 37], [199, 1]]).pvalue:.2g} (select at 64) |")
     b1 = next(ln for ln in lines if ln.startswith("| cemimagedata | 176 | 1 | 0/100 |"))
     assert b1.endswith(f"| {stats.fisher_exact([[0, 100], [98, 2]]).pvalue:.2g} |")
+
+
+def test_envs_are_never_mixed(tmp_path):
+    """Two envs' runs in one folder: a table per env under its name, each run tested against its own env's select."""
+    _write(tmp_path, "select", 176, 1, 10, 100, env="pick")
+    _write(tmp_path, "bc", None, 1, 9, 100, env="pick")
+    _write(tmp_path, "select", 176, 1, 1, 100, env="place")
+    _write(tmp_path, "bc", None, 1, 1, 100, env="place")
+    out = rt.table(rt.load(tmp_path))
+    pick, place = out.split("**place**")
+    assert pick.startswith("**pick**") and "| bc | 1 | 1 | 9/100 |" in pick and "1/100" not in pick
+    assert "| select | 176 | 1 | 1/100 |" in place and "9/100" not in place and "10/100" not in place
+    p_pick = stats.fisher_exact([[9, 91], [10, 90]]).pvalue
+    assert f"| {p_pick:.2g} (select at 176) |" in pick
+    only_pick = {k: v for k, v in rt.load(tmp_path).items() if k[0] == "pick"}
+    assert "**" not in rt.table(only_pick)  # one env: no heading
