@@ -83,7 +83,8 @@ def test_shipped_baseline_checkpoints(env, stage):
                                                        jax.tree_util.tree_leaves(like)))
     meta = checkpoint.read_meta(str(d / stage))
     prov = meta["extra"]["provenance"]
-    assert prov["command"].startswith(f"python -m jvf.{stage} train --ckpt checkpoints/{env}")
+    # trained in checkpoints/ENV, or on the device in experiments/gpu_baselines.sh's copy of its stages (WORK/ENV)
+    assert re.match(rf"^python -m jvf\.{stage} train --ckpt (checkpoints|/tmp/jvf_baselines)/{env} ", prov["command"])
     assert REV.match(prov["git_revision"]) and meta["extra"]["data_dir"] == man["data_dir"]
     assert re.match(r"^[0-9a-f]{64}$", meta["extra"]["data_digest"])
     assert meta["extra"]["train_episodes"] == man["train_episodes"]
