@@ -31,6 +31,9 @@ skipped, so a killed run resumes at the first unfinished stage):
                scene-instruction texts is swapped for the same instruction in a random train phrasing.
                ``--shift-augment s`` (``PipelineConfig.shift_augment``): each episode's frames are translated by a
                random (dy, dx) of up to s pixels at every step.
+               ``--light-augment a`` (``PipelineConfig.light_augment``): each episode's frames are shown under a
+               random photometric change at every step, a brightness gain in [1 - a, 1 + a] times a per-channel
+               tint in [1 - a/4, 1 + a/4] (``light_augmented``), for scenes lit otherwise than the training data.
                ``--distance-weight w`` (``PipelineConfig.distance_weight``, success-BCE objectives): adds w x the
                ranking loss on ``distance_batch``'s pairs, the hand nearer the block an instruction names beating
                the farther one (the seed's "smaller distance to the target object beats larger").
@@ -111,7 +114,8 @@ class PipelineConfig:
                                                  "contrast_weight": 1.0, "color_augment": 0.0,
                                                  "paraphrase_augment": 0.0, "shift_augment": 0,
                                                  "color_augment_mode": "permute", "synth_weight": 0.0,
-                                                 "synth_batch": 32, "distance_weight": 0.0, "distance_margin": 0.02}
+                                                 "synth_batch": 32, "distance_weight": 0.0, "distance_margin": 0.02,
+                                                 "light_augment": 0.0}
 
     name: str
     jepa: jepa.JEPAConfig
@@ -149,6 +153,11 @@ class PipelineConfig:
     # Value stage only: every episode's frames translated by a random (dy, dx) of up to this many pixels at each step
     # (edges replicated; ``shift_augmented``), so that blocks appear at positions no training layout had.
     shift_augment: int = 0
+    # Value stage only: every episode's frames under its own random photometric change at each step
+    # (``light_augmented``): a brightness gain uniform in [1 - a, 1 + a] times a per-channel tint uniform in
+    # [1 - a/4, 1 + a/4], clipped to [0, 255]. 0 = off. A generic colour jitter, not a model of any split's light: it
+    # changes no light direction, shadow or floor texture, and the tint is kept small so that block colours stay apart.
+    light_augment: float = 0.0
     # Value stage only: weight of the synthetic-scene term (``synth_value_loss``), which needs a scene file of
     # ``envs.synth`` (``run(..., synth=FILE)``, ``--synth``): each step, synth_batch posed scenes of thousands of
     # layouts, each under all 16 scene instructions in random train phrasings, by success BCE plus the listwise
@@ -183,6 +192,8 @@ class PipelineConfig:
         if self.color_augment_mode not in COLOR_AUGMENT_MODES:
             raise PipelineError(f"unknown color_augment_mode {self.color_augment_mode!r}; choose one of "
                                 f"{', '.join(COLOR_AUGMENT_MODES)}")
+        if not 0.0 <= self.light_augment < 1.0:
+            raise PipelineError(f"light_augment must be in [0, 1), got {self.light_augment!r}")
         if not 0.0 <= self.paraphrase_augment <= 1.0:
             raise PipelineError(f"paraphrase_augment must be in [0, 1], got {self.paraphrase_augment!r}")
         if not self.synth_weight >= 0.0 or not isinstance(self.synth_batch, int) or self.synth_batch < 1:
@@ -524,6 +535,18 @@ def shift_augmented(data: dict, key: Array, max_shift: int) -> dict:
     return dict(data, shift=jax.random.randint(key, (E, 2), -max_shift, max_shift + 1).astype(jnp.int32))
 
 
+def light_augmented(data: dict, key: Array, strength: float) -> dict:
+    """This step's view of the device data: every episode gets its own photometric change, a brightness gain
+    uniform in [1 - strength, 1 + strength] times a per-channel tint uniform in [1 - strength/4, 1 + strength/4]
+    (the same for all frames of the episode, so windows, ranking pairs and imagined rollouts stay consistent).
+    -> data with "light_gain" [E, 3] f32, which ``frames_at`` applies."""
+    E = data["valid"].shape[0]
+    k_b, k_c = jax.random.split(key)
+    bright = jax.random.uniform(k_b, (E, 1), minval=1.0 - strength, maxval=1.0 + strength)
+    tint = jax.random.uniform(k_c, (E, 3), minval=1.0 - strength / 4, maxval=1.0 + strength / 4)
+    return dict(data, light_gain=(bright * tint).astype(jnp.float32))
+
+
 def _shift_frame(frame: Array, dy: Array, dx: Array) -> Array:
     """frame [h, w, C] -> the same frame moved down dy and right dx pixels, edge pixels replicated."""
     h, w = frame.shape[:2]
@@ -535,8 +558,12 @@ def _shift_frame(frame: Array, dy: Array, dx: Array) -> Array:
 def frames_at(data: dict, ep: Array, t: Array) -> Array:
     """Frames of (ep, t) (any equal shapes) -> [..., h, w, 3] u8, repainted by the episode's colour permutation when
     ``color_augmented`` made this view (a frame whose episode drew the identity is returned as recorded), then
-    translated by the episode's shift when ``shift_augmented`` made it."""
+    scaled by the episode's photometric gain when ``light_augmented`` made it, then translated by the episode's shift
+    when ``shift_augmented`` made it."""
     frames = _recolored_frames(data, ep, t)
+    if "light_gain" in data:
+        gain = data["light_gain"][ep].reshape(ep.shape + (1,) * (len(frames.shape) - len(ep.shape) - 1) + (3,))
+        frames = jnp.clip(jnp.round(frames.astype(jnp.float32) * gain), 0, 255).astype(jnp.uint8)
     if "shift" not in data:
         return frames
     n = len(frames.shape) - 3
@@ -1002,6 +1029,9 @@ def value_loss_fn(cfg: PipelineConfig):
         if cfg.shift_augment > 0:
             key, k_sh = jax.random.split(key)
             data = shift_augmented(data, k_sh, cfg.shift_augment)
+        if cfg.light_augment > 0:  # its own key; without it the key stream is what it always was
+            key, k_li = jax.random.split(key)
+            data = light_augmented(data, k_li, cfg.light_augment)
         if objective in ("bce_rank", "bce_contrast", "bce"):
             if cfg.distance_weight > 0:  # its own key; without the term the key stream is what it always was
                 key, k_d = jax.random.split(key)
@@ -1594,6 +1624,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--shift-augment", type=int, default=None,
                     help="value stage: translate each episode's frames by up to this many pixels at each step "
                          "(default: the config's, 0)")
+    ap.add_argument("--light-augment", type=float, default=None,
+                    help="value stage: each episode's frames under a random brightness gain in [1-a, 1+a] and a "
+                         "per-channel tint in [1-a/4, 1+a/4] at each step (default: the config's, 0)")
     ap.add_argument("--paraphrase-augment", type=float, default=None,
                     help="value stage: share of scene-instruction texts re-phrased with a random train phrasing at "
                          "each step (default: the config's)")
@@ -1642,6 +1675,8 @@ def config_from_args(args: argparse.Namespace) -> PipelineConfig:
         cfg = dataclasses.replace(cfg, shift_augment=args.shift_augment)
     if args.paraphrase_augment is not None:
         cfg = dataclasses.replace(cfg, paraphrase_augment=args.paraphrase_augment)
+    if args.light_augment is not None:
+        cfg = dataclasses.replace(cfg, light_augment=args.light_augment)
     if args.value_trunk is not None:
         cfg = with_value_trunk(cfg, args.value_trunk)
     if args.wm_residual:

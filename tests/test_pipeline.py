@@ -331,6 +331,34 @@ def test_shift_augment_translates_every_frame_of_an_episode_alike():
         dataclasses.replace(pipeline.get_config("tiny"), shift_augment=-1)
 
 
+def test_light_augment_scales_every_frame_of_an_episode_alike():
+    """light_augmented + frames_at against numpy: each episode's frames are multiplied by its own gain (brightness
+    times a small per-channel tint, within the stated bounds), rounded and clipped; 2-d (ep, t) index arrays work."""
+    import jax
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(3)
+    E, T, hw, a = 6, 4, 8, 0.4
+    img = rng.integers(0, 256, size=(E, T, hw, hw, 3)).astype(np.uint8)
+    data = {"images": jnp.asarray(img), "valid": jnp.full((E,), T - 1, jnp.int32)}
+    aug = pipeline.light_augmented(data, jax.random.key(5), a)
+    g = np.asarray(aug["light_gain"])
+    assert g.shape == (E, 3)
+    lo, hi = (1 - a) * (1 - a / 4), (1 + a) * (1 + a / 4)
+    assert (g >= lo - 1e-6).all() and (g <= hi + 1e-6).all() and g.std() > 0.05
+    ratio = g / g.mean(1, keepdims=True)  # the tint: channels of one episode differ by at most (1+a/4)/(1-a/4)
+    assert ratio.max() / ratio.min() <= (1 + a / 4) / (1 - a / 4) * (1 + 1e-6)
+    ep, t = np.repeat(np.arange(E), T).reshape(E, T), np.tile(np.arange(T), E).reshape(E, T)
+    got = np.asarray(pipeline.frames_at(aug, jnp.asarray(ep), jnp.asarray(t)))  # [E, T, hw, hw, 3]
+    want = np.clip(np.round(img.astype(np.float32) * g[:, None, None, None, :]), 0, 255).astype(np.uint8)
+    np.testing.assert_array_equal(got, want)
+    off = pipeline.frames_at(data, jnp.asarray(ep), jnp.asarray(t))
+    np.testing.assert_array_equal(np.asarray(off), img)
+    for bad in (-0.1, 1.0):
+        with pytest.raises(pipeline.PipelineError, match="light_augment"):
+            dataclasses.replace(pipeline.get_config("tiny"), light_augment=bad)
+
+
 def test_paraphrase_augment_rephrases_the_same_instruction():
     """text_specs against the texts a dataset records, and paraphrase_augmented against render_text: with p = 1
     every text becomes the embedding of its own spec in some train phrasing; with p = 0 nothing changes."""
