@@ -308,15 +308,21 @@ def test_palette_colour_augment_draws_new_colours_and_rerenders_the_texts():
         dataclasses.replace(pipeline.get_config("tiny"), color_augment_mode="shuffle")
 
 
+def _random_frames(seed: int, E: int, T: int, hw: int):
+    """-> (uint8 [E, T, hw, hw, 3] random frames, the device-data dict frames_at reads: images, valid)."""
+    import jax.numpy as jnp
+
+    img = np.random.default_rng(seed).integers(0, 256, size=(E, T, hw, hw, 3)).astype(np.uint8)
+    return img, {"images": jnp.asarray(img), "valid": jnp.full((E,), T - 1, jnp.int32)}
+
+
 def test_shift_augment_translates_every_frame_of_an_episode_alike():
     """shift_augmented + frames_at against numpy's edge padding: each episode's frames move by its own (dy, dx)."""
     import jax
     import jax.numpy as jnp
 
-    rng = np.random.default_rng(2)
     E, T, hw, s = 5, 3, 12, 3
-    img = rng.integers(0, 256, size=(E, T, hw, hw, 3)).astype(np.uint8)
-    data = {"images": jnp.asarray(img), "valid": jnp.full((E,), T - 1, jnp.int32)}
+    img, data = _random_frames(2, E, T, hw)
     aug = pipeline.shift_augmented(data, jax.random.key(4), s)
     sh = np.asarray(aug["shift"])
     assert sh.shape == (E, 2) and np.abs(sh).max() <= s and (sh != 0).any()
@@ -337,10 +343,8 @@ def test_light_augment_scales_every_frame_of_an_episode_alike():
     import jax
     import jax.numpy as jnp
 
-    rng = np.random.default_rng(3)
     E, T, hw, a = 6, 4, 8, 0.4
-    img = rng.integers(0, 256, size=(E, T, hw, hw, 3)).astype(np.uint8)
-    data = {"images": jnp.asarray(img), "valid": jnp.full((E,), T - 1, jnp.int32)}
+    img, data = _random_frames(3, E, T, hw)
     aug = pipeline.light_augmented(data, jax.random.key(5), a)
     g = np.asarray(aug["light_gain"])
     assert g.shape == (E, 3)
