@@ -35,14 +35,13 @@ def _auc(pos: np.ndarray, neg: np.ndarray) -> float | None:
 
 
 def _same_encoder(a: str, b: str) -> bool:
-    """The latest encoder checkpoints of two checkpoint dirs hold identical files."""
-    import filecmp
+    """The encoder stages of two checkpoint dirs hold identical files (``experiments.value_objectives._same_tree``,
+    the check its ``prepare`` makes of the copies a retrained value sits on)."""
     from pathlib import Path
 
-    from jvf import checkpoint
+    from experiments.value_objectives import _same_tree
 
-    da, db = (Path(checkpoint.read_meta(str(Path(d) / "encoder"))["_dir"]) for d in (a, b))
-    return all(filecmp.cmp(da / f, db / f, shallow=False) for f in ("meta.json", "params.safetensors"))
+    return _same_tree(Path(a) / "encoder", Path(b) / "encoder")
 
 
 def load_values(ckpt: str, values: dict[str, str], like_cfg) -> dict:

@@ -562,7 +562,7 @@ def frames_at(data: dict, ep: Array, t: Array) -> Array:
     when ``shift_augmented`` made it."""
     frames = _recolored_frames(data, ep, t)
     if "light_gain" in data:
-        gain = data["light_gain"][ep].reshape(ep.shape + (1,) * (len(frames.shape) - len(ep.shape) - 1) + (3,))
+        gain = data["light_gain"][ep][..., None, None, :]  # [..., 1, 1, 3] against frames [..., h, w, 3]
         frames = jnp.clip(jnp.round(frames.astype(jnp.float32) * gain), 0, 255).astype(jnp.uint8)
     if "shift" not in data:
         return frames
